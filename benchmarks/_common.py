@@ -1,0 +1,116 @@
+"""Shared pieces of the benchmark scripts: data sets, reference filters, timing."""
+
+import glob
+import os
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from orientrack_ros.core import estimate_orientation  # noqa: E402
+from orientrack_ros.core.calibration import (  # noqa: E402
+    estimate_time_offset, fit_calibration, interpolate_quat)
+from orientrack_ros.core.metrics import orientation_errors  # noqa: E402
+from orientrack_ros.io.datasets import ese650_fitset, load_broad, load_ese650  # noqa: E402
+
+DATA = os.environ.get('ORIENTRACK_DATA', os.path.join(os.path.dirname(ROOT), 'shared', 'data'))
+
+
+def wxyz_to_xyzw(q):
+    """Reorder (N, 4) w, x, y, z quaternions to x, y, z, w."""
+    q = np.asarray(q, dtype=float)
+    return q[:, [1, 2, 3, 0]]
+
+
+def run_ours(t, gyro, accel):
+    """orientrack_ros UKF."""
+    return estimate_orientation(t, gyro, accel)
+
+
+def run_vqf(t, gyro, accel):
+    """VQF (online, 6D), Laidig & Seel 2023."""
+    from vqf import VQF
+    ts = float(np.median(np.diff(t)))
+    v = VQF(ts)
+    out = v.updateBatch(np.ascontiguousarray(gyro), np.ascontiguousarray(accel))
+    return wxyz_to_xyzw(out['quat6D'])
+
+
+def run_fusion(t, gyro, accel):
+    """x-io Fusion (imufusion), gyro offset correction on, recommended settings."""
+    import imufusion
+    fs = 1.0 / float(np.median(np.diff(t)))
+    ahrs = imufusion.Ahrs()
+    s = imufusion.AhrsSettings()
+    s.convention = imufusion.CONVENTION_NWU
+    s.gain = 0.5
+    s.gyroscope_range = 2000.0
+    s.acceleration_rejection = 10.0
+    s.rejection_timeout = int(5 * fs)
+    s.sample_rate = fs
+    ahrs.set_settings(s)
+    bias = imufusion.Bias()
+    bs = imufusion.BiasSettings()
+    bs.sample_rate = fs
+    bias.set_settings(bs)
+    g_dps = np.degrees(gyro)
+    a_g = accel / 9.80665
+    out = np.empty((t.shape[0], 4))
+    for k in range(t.shape[0]):
+        g = bias.update(np.ascontiguousarray(g_dps[k]))
+        ahrs.update_no_magnetometer(g, np.ascontiguousarray(a_g[k]))
+        out[k] = ahrs.get_quaternion()
+    return wxyz_to_xyzw(out)
+
+
+def run_madgwick(t, gyro, accel):
+    """ahrs Madgwick (pure Python), default IMU gain."""
+    from ahrs.filters import Madgwick
+    fs = 1.0 / float(np.median(np.diff(t)))
+    m = Madgwick(gyr=gyro, acc=accel, frequency=fs)
+    return wxyz_to_xyzw(m.Q)
+
+
+FILTERS = [('orientrack UKF', run_ours), ('VQF', run_vqf), ('Fusion', run_fusion),
+           ('Madgwick', run_madgwick)]
+
+
+def have_data():
+    """True if the shared data folder exists."""
+    return os.path.isdir(os.path.join(DATA, 'ese650')) or os.path.isdir(os.path.join(DATA, 'broad'))
+
+
+def ese650_recordings(model='scale'):
+    """Yield (name, Recording, gt_at_imu, mask): each set calibrated on the others."""
+    imus = sorted(glob.glob(os.path.join(DATA, 'ese650', 'imu', 'imuRaw*.mat')))
+    pairs = []
+    for p in imus:
+        v = p.replace(os.sep + 'imu' + os.sep, os.sep + 'vicon' + os.sep).replace('imuRaw', 'viconRot')
+        if os.path.isfile(v):
+            pairs.append((p, v))
+    fitsets = [ese650_fitset(p, v) for p, v in pairs]
+    for i, (p, v) in enumerate(pairs):
+        cal = fit_calibration([s for j, s in enumerate(fitsets) if j != i], model=model)
+        rec = load_ese650(p, cal, vicon_path=v)
+        # the clock offset is a property of the recording: estimate it on this set
+        gt_t = rec.gt_t + cal.time_offset
+        off = estimate_time_offset(rec.t, rec.gyro, gt_t, rec.gt_q)
+        gt = interpolate_quat(gt_t - off, rec.gt_q, rec.t)
+        yield os.path.basename(p).replace('.mat', ''), rec, gt, None, False
+
+
+def broad_recordings():
+    """Yield (name, Recording, gt_at_imu, mask, body_alignment) of the BROAD trials."""
+    for p in sorted(glob.glob(os.path.join(DATA, 'broad', '*.mat'))):
+        rec = load_broad(p)
+        yield os.path.basename(p).replace('.mat', ''), rec, rec.gt_q, rec.mask, True
+
+
+def timed(fn, *args):
+    """(result, seconds) of fn(*args)."""
+    t0 = time.perf_counter()
+    r = fn(*args)
+    return r, time.perf_counter() - t0

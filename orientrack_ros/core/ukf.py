@@ -1,0 +1,311 @@
+"""Quaternion Unscented Kalman Filter for orientation from a gyro and an accelerometer.
+
+State: orientation ``q`` (body to world, ``(x, y, z, w)``, see :mod:`.quaternion`) and
+the gyro bias ``b`` (rad/s). The covariance lives in the 6-D tangent space
+``[dtheta, dbias]`` with ``dtheta`` a body-frame rotation vector, so it never carries the
+unit-norm constraint. One step:
+
+1. sigma points ``+-sqrt(n)`` times the columns of ``chol(P + Q dt)``, all weights
+   ``1/2n`` (positive);
+2. each point propagated by the bias-corrected gyro over the stamp difference;
+3. the mean quaternion by gradient descent on the rotation-vector residuals (each
+   residual is the shortest rotation, so ``q`` and ``-q`` agree), capped iterations and
+   a convergence threshold;
+4. the accelerometer direction compared with the world z axis seen from each point;
+   skipped when ``| |a| - g | / g`` exceeds ``accel_gate`` and down-weighted below it;
+5. while at rest (gyro and accel steady for ``rest_time``) a zero-rate measurement of
+   the bias, which makes the vertical gyro bias observable;
+6. ``P`` symmetrised; a factorisation failure is repaired and reported.
+
+A frozen gyro (all axes steady at a rate the accelerometer contradicts) is detected
+over a short window; while frozen the gyro is not integrated and the process noise is
+raised to ``gyro_fault_noise`` so the accelerometer re-anchors roll and pitch.
+"""
+
+from dataclasses import dataclass, asdict, fields
+
+import numpy as np
+
+from . import _kernel as K
+from . import quaternion as quat
+from .errors import OrientrackError
+
+GRAVITY = 9.80665
+
+
+@dataclass
+class UKFParams:
+    """Tunables of :class:`OrientationUKF`, with units. Defaults suit MEMS IMUs at 100-1000 Hz."""
+
+    gyro_noise: float = 0.005         #: rad/sqrt(s), process noise (angle random walk)
+    bias_noise: float = 2e-4          #: rad/s/sqrt(s), gyro bias random walk
+    accel_noise: float = 0.05         #: rad, noise of the measured gravity direction
+    accel_gate: float = 0.5           #: | |a| - g | / g above which the accel update is skipped
+    accel_adapt: float = 0.2          #: relative deviation at which the accel noise doubles
+    gravity: float = GRAVITY          #: m/s^2
+    max_iterations: int = 20          #: cap of the quaternion-mean iterations
+    mean_tolerance: float = 1e-9      #: rad, convergence threshold of the quaternion mean
+    rest_gyro: float = 0.05           #: rad/s, rest detection gyro threshold
+    rest_accel: float = 0.3           #: m/s^2, rest detection accel threshold
+    rest_time: float = 0.5            #: s at rest before zero-rate bias updates
+    rest_noise: float = 0.02          #: rad/s, noise of the zero-rate measurement
+    frozen_gyro_std: float = 0.012    #: rad/s, frozen gyro: max per-axis std over 10 samples
+    frozen_gyro_offset: float = 0.08  #: rad/s, frozen gyro: min |gyro - bias|
+    frozen_accel_std: float = 0.25    #: m/s^2, frozen gyro: min accel std (board moving)
+    gyro_fault_noise: float = 1.0     #: rad/sqrt(s), process noise while the gyro is frozen
+    max_dt: float = 0.1               #: s, larger stamp steps are clamped
+    rest_tau: float = 0.1             #: s, low-pass time constant of the rest detector
+    accel_tau: float = 3.0            #: s, accel low-pass in the gyro-strapdown frame
+    estimate_bias: bool = True        #: keep the gyro bias in the state
+    init_duration: float = 1.0        #: s of samples used to initialise
+    init_tilt_std: float = 0.05       #: rad, initial roll/pitch std (at rest)
+    init_yaw_std: float = 0.01        #: rad, initial yaw std (yaw starts at 0)
+    init_bias_std: float = 0.01       #: rad/s, initial bias std after a rest start
+    moving_bias_std: float = 0.05     #: rad/s, initial bias std when the start is not at rest
+
+    def __post_init__(self):
+        """Check every value; raise :class:`OrientrackError` naming the bad one."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == 'estimate_bias':
+                if not isinstance(v, (bool, np.bool_)):
+                    raise OrientrackError(f'estimate_bias must be a bool, got {v!r}')
+                continue
+            if not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise OrientrackError(f'{f.name} must be a finite number, got {v!r}')
+            if f.name != 'init_duration' and v <= 0:
+                raise OrientrackError(f'{f.name} must be > 0, got {v!r}')
+            if v < 0:
+                raise OrientrackError(f'{f.name} must be >= 0, got {v!r}')
+
+    @classmethod
+    def from_kwargs(cls, **kwargs):
+        """Build from keyword arguments; an unknown name raises :class:`OrientrackError`."""
+        names = {f.name for f in fields(cls)}
+        bad = sorted(set(kwargs) - names)
+        if bad:
+            raise OrientrackError(f'unknown UKF parameter(s) {bad!r}; known: {sorted(names)!r}')
+        return cls(**kwargs)
+
+    def as_vector(self):
+        """The float vector the compiled kernel reads."""
+        v = np.empty(K.N_PRM)
+        v[K.P_GYRO_NOISE] = self.gyro_noise
+        v[K.P_BIAS_NOISE] = self.bias_noise
+        v[K.P_ACCEL_NOISE] = self.accel_noise
+        v[K.P_ACCEL_GATE] = self.accel_gate
+        v[K.P_ACCEL_ADAPT] = self.accel_adapt
+        v[K.P_GRAVITY] = self.gravity
+        v[K.P_MAX_ITER] = self.max_iterations
+        v[K.P_MEAN_TOL] = self.mean_tolerance
+        v[K.P_REST_GYRO] = self.rest_gyro
+        v[K.P_REST_ACCEL] = self.rest_accel
+        v[K.P_REST_TIME] = self.rest_time
+        v[K.P_REST_NOISE] = self.rest_noise
+        v[K.P_FROZEN_GYRO] = self.frozen_gyro_std
+        v[K.P_FROZEN_OFFSET] = self.frozen_gyro_offset
+        v[K.P_FROZEN_ACCEL] = self.frozen_accel_std
+        v[K.P_FAULT_NOISE] = self.gyro_fault_noise
+        v[K.P_MAX_DT] = self.max_dt
+        v[K.P_REST_TAU] = self.rest_tau
+        v[K.P_ACCEL_TAU] = self.accel_tau
+        return v
+
+    def as_dict(self):
+        """Plain dict of all values."""
+        return asdict(self)
+
+
+@dataclass
+class InitResult:
+    """Initial state found by :func:`initial_state`."""
+
+    q: np.ndarray     #: (4,) orientation, yaw 0
+    bias: np.ndarray  #: (3,) rad/s
+    P: np.ndarray     #: (n, n)
+    at_rest: bool     #: True if the window was stationary
+
+
+def check_imu_arrays(t, gyro, accel):
+    """Validate batch inputs; return float arrays (N,), (N, 3), (N, 3).
+
+    :raises OrientrackError: wrong shapes, lengths, non-finite values or stamps that
+        decrease.
+    """
+    t = np.asarray(t, dtype=float)
+    gyro = np.asarray(gyro, dtype=float)
+    accel = np.asarray(accel, dtype=float)
+    if t.ndim != 1:
+        raise OrientrackError(f't must have shape (N,), got {t.shape!r}')
+    n = t.shape[0]
+    for name, a in (('gyro', gyro), ('accel', accel)):
+        if a.shape != (n, 3):
+            raise OrientrackError(f'{name} must have shape ({n}, 3) to match t, got {a.shape!r}')
+    for name, a in (('t', t), ('gyro', gyro), ('accel', accel)):
+        if not np.all(np.isfinite(a)):
+            raise OrientrackError(f'{name} contains NaN or inf')
+    if n and np.any(np.diff(t) < 0):
+        raise OrientrackError('t must not decrease')
+    return t, gyro, accel
+
+
+def initial_state(t, gyro, accel, params):
+    """Initial orientation, bias and covariance from the first ``init_duration`` seconds.
+
+    At rest (gyro and accel spread below the rest thresholds) the bias is the mean gyro
+    and the tilt comes from the mean accelerometer. Otherwise the bias starts at zero
+    with ``moving_bias_std`` and the tilt comes from the first samples' accelerometer
+    with a larger uncertainty.
+    """
+    t, gyro, accel = check_imu_arrays(t, gyro, accel)
+    if t.shape[0] == 0:
+        raise OrientrackError('need at least one sample to initialise')
+    sel = t - t[0] <= params.init_duration
+    g, a = gyro[sel], accel[sel]
+    at_rest = bool(
+        g.shape[0] >= 5
+        and np.all(np.std(g, axis=0) < params.rest_gyro)
+        and np.all(np.std(a, axis=0) < params.rest_accel)
+        and abs(np.linalg.norm(a.mean(axis=0)) - params.gravity) < params.accel_gate * params.gravity)
+    n = 6 if params.estimate_bias else 3
+    P = np.zeros((n, n))
+    if at_rest:
+        bias = g.mean(axis=0)
+        a0 = a.mean(axis=0)
+        tilt_std = params.init_tilt_std
+        bias_std = params.init_bias_std
+    else:
+        bias = np.zeros(3)
+        a0 = a[:min(5, a.shape[0])].mean(axis=0)
+        tilt_std = 4 * params.init_tilt_std
+        bias_std = params.moving_bias_std
+    if np.linalg.norm(a0) == 0:
+        a0 = np.array([0.0, 0.0, 1.0])
+    q0 = quat.tilt_from_accel(a0)
+    P[0, 0] = P[1, 1] = tilt_std ** 2
+    P[2, 2] = params.init_yaw_std ** 2
+    if n == 6:
+        P[3:, 3:] = np.eye(3) * bias_std ** 2
+    if not params.estimate_bias:
+        bias = bias if at_rest else np.zeros(3)
+    return InitResult(q=q0, bias=bias, P=P, at_rest=at_rest)
+
+
+class OrientationUKF:
+    """Per-sample quaternion UKF; the node and the batch function both drive this step.
+
+    :param params: :class:`UKFParams` (defaults if None).
+    :param implementation: ``'numba'`` (compiled kernel) or ``'numpy'`` (vectorised
+        reference, slower, same numbers).
+    """
+
+    def __init__(self, params=None, implementation='numba'):
+        self.params = params if params is not None else UKFParams()
+        if implementation not in ('numba', 'numpy'):
+            raise OrientrackError(
+                f"implementation must be 'numba' or 'numpy', got {implementation!r}")
+        if implementation == 'numpy':
+            from .ukf_reference import ukf_step_reference
+            self._step = ukf_step_reference
+        else:
+            self._step = K.ukf_step
+        self._prm = self.params.as_vector()
+        self.q = None
+        self.b = np.zeros(3)
+        self.P = None
+        self.aux = np.zeros(K.N_AUX)
+        self.last_flags = 0
+
+    @property
+    def initialised(self):
+        """True once a state exists."""
+        return self.q is not None
+
+    def initialise(self, init):
+        """Set the state from an :class:`InitResult`."""
+        self.q = np.array(init.q, dtype=float)
+        self.b = np.array(init.bias, dtype=float)
+        self.P = np.array(init.P, dtype=float)
+        self.aux = np.zeros(K.N_AUX)
+
+    def reset(self):
+        """Forget the state; :meth:`initialise` must be called again."""
+        self.q = None
+        self.P = None
+        self.b = np.zeros(3)
+        self.aux = np.zeros(K.N_AUX)
+
+    def step(self, dt, gyro, accel):
+        """Advance by one sample: dt in s (> 0), gyro (3,) rad/s, accel (3,) m/s^2.
+
+        :returns: flag bits (``F_*`` of :mod:`._kernel`).
+        :raises OrientrackError: not initialised, dt <= 0 or non-finite input.
+        """
+        if self.q is None:
+            raise OrientrackError('filter is not initialised')
+        if not (dt > 0 and np.isfinite(dt)):
+            raise OrientrackError(f'dt must be finite and > 0, got {dt!r}')
+        gyro = np.asarray(gyro, dtype=float)
+        accel = np.asarray(accel, dtype=float)
+        if gyro.shape != (3,) or accel.shape != (3,):
+            raise OrientrackError(
+                f'gyro and accel must have shape (3,), got {gyro.shape!r} and {accel.shape!r}')
+        if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+            raise OrientrackError('gyro and accel must be finite')
+        self.last_flags = int(self._step(self.q, self.b, self.P, gyro, accel, float(dt),
+                                         self._prm, self.aux, self.params.estimate_bias))
+        return self.last_flags
+
+    def covariance_world(self):
+        """Orientation covariance (3, 3) about the world axes: R P R^T."""
+        R = quat.to_matrix(self.q)
+        return R @ self.P[:3, :3] @ R.T
+
+
+def estimate_orientation(t, gyro, accel, return_covariance=False, implementation='numba',
+                         return_bias=False, **params):
+    """Orientation of an IMU over a recording.
+
+    :param t: (N,) stamps in s, non-decreasing (equal stamps are skipped).
+    :param gyro: (N, 3) angular rate in rad/s, body frame.
+    :param accel: (N, 3) specific force in m/s^2 (REP-145: +9.81 on z when level at rest).
+    :param return_covariance: also return the (N, 3, 3) orientation covariance about
+        the world axes.
+    :param implementation: ``'numba'`` or ``'numpy'`` (reference).
+    :param return_bias: also return the final (3,) gyro bias estimate.
+    :param params: any field of :class:`UKFParams`.
+    :returns: (N, 4) body-to-world unit quaternions (x, y, z, w); with
+        ``return_covariance`` a tuple ``(q, cov)``; with ``return_bias`` the bias last.
+    :raises OrientrackError: bad shapes, non-finite values, decreasing stamps, unknown
+        parameters.
+    """
+    prm = UKFParams.from_kwargs(**params)
+    t, gyro, accel = check_imu_arrays(t, gyro, accel)
+    n = t.shape[0]
+    out_q = np.empty((n, 4))
+    out_p = np.empty((n, 3, 3))
+    flags = np.zeros(n, dtype=np.int64)
+    if n:
+        init = initial_state(t, gyro, accel, prm)
+        f = OrientationUKF(prm, implementation)
+        f.initialise(init)
+        dts = np.diff(t, prepend=t[0])
+        if implementation == 'numba':
+            K.run_batch(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, prm.estimate_bias,
+                        out_q, out_p, flags)
+        else:
+            for k in range(n):
+                if dts[k] > 0:
+                    flags[k] = f.step(dts[k], gyro[k], accel[k])
+                out_q[k] = f.q
+                out_p[k] = f.P[:3, :3]
+        bias = f.b.copy()
+    else:
+        bias = np.zeros(3)
+    result = [out_q]
+    if return_covariance:
+        R = quat.to_matrix(out_q)
+        result.append(R @ out_p @ np.swapaxes(R, -1, -2))
+    if return_bias:
+        result.append(bias)
+    return result[0] if len(result) == 1 else tuple(result)

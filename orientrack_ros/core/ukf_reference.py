@@ -1,0 +1,80 @@
+"""Vectorised numpy implementation of the UKF step: the reference the compiled kernel is
+tested against. Same arguments and in-place semantics as :func:`._kernel.ukf_step`.
+"""
+
+import numpy as np
+
+from . import _kernel as K
+from . import quaternion as quat
+
+
+def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
+    """One UKF step in plain numpy; see :func:`orientrack_ros.core._kernel.ukf_step`."""
+    n = P.shape[0]
+    dt = min(dt, prm[K.P_MAX_DT])
+    flags = K.detect(aux, gyro, accel, b, dt, prm)
+    frozen = bool(flags & K.F_FROZEN)
+    w = np.zeros(3) if frozen else np.asarray(gyro, dtype=float)
+    qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
+    noise = np.full(n, qn ** 2 * dt)
+    if n == 6:
+        noise[3:] = prm[K.P_BIAS_NOISE] ** 2 * dt
+    Pq = P + np.diag(noise)
+    try:
+        L = np.linalg.cholesky(Pq)
+    except np.linalg.LinAlgError:
+        L = np.diag(np.sqrt(np.maximum(np.abs(np.diag(Pq)), 1e-12)))
+        flags |= K.F_COV_REPAIRED
+    m = 2 * n
+    D = np.sqrt(n) * np.concatenate([L.T, -L.T])            # (m, n) sigma offsets
+    sq = quat.multiply(q, quat.from_rotvec(D[:, :3]))
+    sb = b + (D[:, 3:] if n == 6 else 0.0)
+    rate = np.zeros((m, 3)) if frozen else (w - sb) * dt
+    sq = quat.multiply(sq, quat.from_rotvec(rate))
+    qm = q if frozen else quat.multiply(q, quat.from_rotvec((w - b) * dt))
+    for _ in range(int(prm[K.P_MAX_ITER])):
+        e = quat.to_rotvec(quat.multiply(quat.conjugate(qm), sq))
+        ebar = e.mean(axis=0)
+        qm = quat.normalize(quat.multiply(qm, quat.from_rotvec(ebar)))
+        if np.linalg.norm(ebar) < prm[K.P_MEAN_TOL]:
+            break
+    e = quat.to_rotvec(quat.multiply(quat.conjugate(qm), sq))
+    bm = sb.mean(axis=0) if n == 6 else b
+    W = np.concatenate([e, sb - bm], axis=1) if n == 6 else e
+    Pp = W.T @ W / m
+    g = prm[K.P_GRAVITY]
+    an = np.linalg.norm(accel)
+    dev = abs(an - g) / g
+    zm = np.empty(3)
+    K.lowpass_accel(aux, gyro, accel, b, dt, prm, frozen, zm)
+    zn = np.linalg.norm(zm)
+    dx = np.zeros(n)
+    if an > 0 and zn > 0 and dev <= prm[K.P_ACCEL_GATE]:
+        flags |= K.F_ACCEL_USED
+        Z = quat.rotate_inverse(sq, np.array([0.0, 0.0, 1.0]))
+        zbar = Z.mean(axis=0)
+        dZ = Z - zbar
+        Pzz = dZ.T @ dZ / m + np.eye(3) * prm[K.P_ACCEL_NOISE] ** 2 * (
+            1.0 + (dev / prm[K.P_ACCEL_ADAPT]) ** 2)
+        Pxz = W.T @ dZ / m
+        gain = Pxz @ np.linalg.inv(Pzz)
+        u = quat.rotate_inverse(qm, np.array([0.0, 0.0, 1.0]))
+        gain[:3] -= np.outer(u, u @ gain[:3])
+        dx = gain @ (zm / zn - zbar)
+        KPxz = gain @ Pxz.T
+        Pp = Pp - KPxz - KPxz.T + gain @ Pzz @ gain.T
+    elif an > 0:
+        flags |= K.F_ACCEL_GATED
+    qnew = quat.normalize(quat.multiply(qm, quat.from_rotvec(dx[:3])))
+    bnew = bm + dx[3:] if (n == 6 and estimate_bias) else np.asarray(b, dtype=float)
+    if n == 6 and estimate_bias and (flags & K.F_REST) and not frozen:
+        Sb = Pp[3:, 3:] + np.eye(3) * prm[K.P_REST_NOISE] ** 2
+        gain = Pp[:, 3:] @ np.linalg.inv(Sb)
+        dxb = gain @ (aux[K.A_LP_GYRO:K.A_LP_GYRO + 3] - bnew)
+        qnew = quat.normalize(quat.multiply(qnew, quat.from_rotvec(dxb[:3])))
+        bnew = bnew + dxb[3:]
+        Pp = Pp - gain @ Pp[3:, :]
+    q[:] = qnew
+    b[:] = bnew
+    P[:] = 0.5 * (Pp + Pp.T)
+    return flags
