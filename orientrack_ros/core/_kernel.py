@@ -45,12 +45,13 @@ P_REST_TIME = 10      # s: time at rest before bias updates start
 P_REST_NOISE = 11     # rad/s: noise of the zero-rate measurement at rest
 P_FROZEN_GYRO = 12    # rad/s: frozen gyro, max per-axis std over the window
 P_FROZEN_OFFSET = 13  # rad/s: frozen gyro, min |gyro - bias| (claims a rotation)
-P_FROZEN_ACCEL = 14   # m/s^2: frozen gyro, min accel std (the board moves)
+P_FROZEN_ACCEL = 14   # m/s^2: frozen gyro, min accel range over the window (the board moves)
 P_FAULT_NOISE = 15    # rad/sqrt(s): process noise while the gyro is frozen
 P_MAX_DT = 16         # s: dt is clamped to this
 P_REST_TAU = 17       # s: low-pass time constant of the rest detector
 P_ACCEL_TAU = 18      # s: low-pass time constant of the accel in the gyro-strapdown frame
-N_PRM = 19
+P_FROZEN_RATIO = 19   # frozen gyro: accel range must exceed this times what the rate explains
+N_PRM = 20
 
 # detector state indices
 A_LP_GYRO = 0     # 3: low-passed gyro
@@ -167,12 +168,16 @@ def detect(aux, gyro, accel, bias, dt, prm):
     alpha = dt / (prm[P_REST_TAU] + dt)
     dg = 0.0
     da = 0.0
+    rate = 0.0
     for i in range(3):
         aux[A_LP_GYRO + i] += alpha * (gyro[i] - aux[A_LP_GYRO + i])
         aux[A_LP_ACCEL + i] += alpha * (accel[i] - aux[A_LP_ACCEL + i])
         dg += (gyro[i] - aux[A_LP_GYRO + i]) ** 2
         da += (accel[i] - aux[A_LP_ACCEL + i]) ** 2
-    if math.sqrt(dg) < prm[P_REST_GYRO] and math.sqrt(da) < prm[P_REST_ACCEL]:
+        rate += (aux[A_LP_GYRO + i] - bias[i]) ** 2
+    # at rest: the gyro is steady and near the bias, the accelerometer steady
+    if (math.sqrt(dg) < prm[P_REST_GYRO] and math.sqrt(rate) < prm[P_REST_GYRO]
+            and math.sqrt(da) < prm[P_REST_ACCEL]):
         aux[A_REST_T] += dt
     else:
         aux[A_REST_T] = 0.0
@@ -189,26 +194,33 @@ def detect(aux, gyro, accel, bias, dt, prm):
         aux[A_RING_N] += 1.0
     aux[A_FROZEN] = 0.0
     if aux[A_RING_N] >= FROZEN_WINDOW:
+        # the gyro is steady (spread within its noise) and claims a rotation, while the
+        # accelerometer changes far more than that rotation can explain
         gstd_max = 0.0
-        astd2 = 0.0
         off2 = 0.0
+        arange2 = 0.0
         for c in range(6):
             m = 0.0
+            lo = np.inf
+            hi = -np.inf
             for k in range(FROZEN_WINDOW):
-                m += aux[A_RING + k * 6 + c]
+                x = aux[A_RING + k * 6 + c]
+                m += x
+                lo = min(lo, x)
+                hi = max(hi, x)
             m /= FROZEN_WINDOW
-            v = 0.0
-            for k in range(FROZEN_WINDOW):
-                v += (aux[A_RING + k * 6 + c] - m) ** 2
-            v /= FROZEN_WINDOW
             if c < 3:
-                if math.sqrt(v) > gstd_max:
-                    gstd_max = math.sqrt(v)
+                v = 0.0
+                for k in range(FROZEN_WINDOW):
+                    v += (aux[A_RING + k * 6 + c] - m) ** 2
+                gstd_max = max(gstd_max, math.sqrt(v / FROZEN_WINDOW))
                 off2 += (m - bias[c]) ** 2
             else:
-                astd2 += v
+                arange2 += (hi - lo) ** 2
+        explained = math.sqrt(off2) * prm[P_GRAVITY] * dt * FROZEN_WINDOW
         if (gstd_max <= prm[P_FROZEN_GYRO] and math.sqrt(off2) >= prm[P_FROZEN_OFFSET]
-                and math.sqrt(astd2) >= prm[P_FROZEN_ACCEL]):
+                and math.sqrt(arange2) >= prm[P_FROZEN_ACCEL]
+                and math.sqrt(arange2) >= prm[P_FROZEN_RATIO] * explained):
             aux[A_FROZEN] = 1.0
             flags |= F_FROZEN
     return flags

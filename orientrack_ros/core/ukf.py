@@ -45,13 +45,14 @@ class UKFParams:
     gravity: float = GRAVITY          #: m/s^2
     max_iterations: int = 20          #: cap of the quaternion-mean iterations
     mean_tolerance: float = 1e-9      #: rad, convergence threshold of the quaternion mean
-    rest_gyro: float = 0.05           #: rad/s, rest detection gyro threshold
+    rest_gyro: float = 0.03           #: rad/s, rest: max gyro deviation and rate
     rest_accel: float = 0.3           #: m/s^2, rest detection accel threshold
     rest_time: float = 0.5            #: s at rest before zero-rate bias updates
     rest_noise: float = 0.02          #: rad/s, noise of the zero-rate measurement
     frozen_gyro_std: float = 0.012    #: rad/s, frozen gyro: max per-axis std over 10 samples
     frozen_gyro_offset: float = 0.08  #: rad/s, frozen gyro: min |gyro - bias|
-    frozen_accel_std: float = 0.25    #: m/s^2, frozen gyro: min accel std (board moving)
+    frozen_accel_range: float = 0.5   #: m/s^2, frozen gyro: min accel range over 10 samples
+    frozen_accel_ratio: float = 2.5   #: frozen gyro: accel range / range the gyro rate explains
     gyro_fault_noise: float = 1.0     #: rad/sqrt(s), process noise while the gyro is frozen
     max_dt: float = 0.1               #: s, larger stamp steps are clamped
     rest_tau: float = 0.1             #: s, low-pass time constant of the rest detector
@@ -104,7 +105,8 @@ class UKFParams:
         v[K.P_REST_NOISE] = self.rest_noise
         v[K.P_FROZEN_GYRO] = self.frozen_gyro_std
         v[K.P_FROZEN_OFFSET] = self.frozen_gyro_offset
-        v[K.P_FROZEN_ACCEL] = self.frozen_accel_std
+        v[K.P_FROZEN_ACCEL] = self.frozen_accel_range
+        v[K.P_FROZEN_RATIO] = self.frozen_accel_ratio
         v[K.P_FAULT_NOISE] = self.gyro_fault_noise
         v[K.P_MAX_DT] = self.max_dt
         v[K.P_REST_TAU] = self.rest_tau

@@ -1,0 +1,80 @@
+"""Pieces every node shares: drop counting with throttled logs, latency statistics,
+the ``main()`` shape."""
+
+import collections
+import signal
+import sys
+
+import numpy as np
+
+
+class DropCounter:
+    """Counts dropped inputs by reason and logs each reason throttled."""
+
+    def __init__(self, logger, throttle_sec=5.0):
+        self.counts = collections.Counter()
+        self._logger = logger
+        self._throttle = throttle_sec
+
+    def drop(self, reason, detail=''):
+        """Count one drop of ``reason`` and warn (throttled per call site)."""
+        self.counts[reason] += 1
+        self._logger.warning(
+            f'dropped input ({reason}){": " + detail if detail else ""}; '
+            f'{self.counts[reason]} so far',
+            throttle_duration_sec=self._throttle)
+
+    def total(self):
+        """All drops."""
+        return sum(self.counts.values())
+
+    def as_dict(self):
+        """``{'drops.<reason>': n}``."""
+        return {f'drops.{k}': v for k, v in sorted(self.counts.items())}
+
+
+class LatencyStats:
+    """Ring buffer of processing times (s) with percentiles."""
+
+    def __init__(self, size=20000):
+        self._buf = np.zeros(size)
+        self._n = 0
+
+    def add(self, dt):
+        """Record one duration in s."""
+        self._buf[self._n % self._buf.shape[0]] = dt
+        self._n += 1
+
+    def percentiles(self, ps=(50, 99, 100)):
+        """Percentiles in ms over the buffer (zeros if empty)."""
+        n = min(self._n, self._buf.shape[0])
+        if n == 0:
+            return [0.0 for _ in ps]
+        return [float(np.percentile(self._buf[:n], p)) * 1e3 for p in ps]
+
+
+def run_node(node_cls, args=None):
+    """Init rclpy, spin one node, shut down cleanly on SIGINT/SIGTERM; return exit code."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args if args is not None else sys.argv)
+    # SIGTERM behaves like SIGINT: a clean shutdown
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    node = None
+    code = 0
+    try:
+        node = node_cls()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        if node is not None:
+            try:
+                node.on_shutdown()
+            except AttributeError:
+                pass
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return getattr(node, 'exit_code', code) or code

@@ -1,0 +1,93 @@
+"""The one place where ROS message fields are read and written."""
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
+from sensor_msgs.msg import Imu
+
+
+def stamp_to_sec(stamp):
+    """builtin_interfaces/Time to float seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def sec_to_stamp(t):
+    """Float seconds to builtin_interfaces/Time."""
+    sec = math.floor(t)
+    nsec = int(round((t - sec) * 1e9))
+    if nsec >= 1_000_000_000:
+        sec, nsec = sec + 1, nsec - 1_000_000_000
+    return Time(sec=int(sec), nanosec=nsec)
+
+
+def imu_arrays(msg):
+    """(gyro (3,), accel (3,)) float arrays of a sensor_msgs/Imu."""
+    w, a = msg.angular_velocity, msg.linear_acceleration
+    return np.array([w.x, w.y, w.z]), np.array([a.x, a.y, a.z])
+
+
+def imu_fields_marked_absent(msg):
+    """Names of the fields whose covariance[0] is -1 ("not provided", REP-145)."""
+    out = []
+    if msg.angular_velocity_covariance[0] == -1.0:
+        out.append('angular_velocity')
+    if msg.linear_acceleration_covariance[0] == -1.0:
+        out.append('linear_acceleration')
+    return out
+
+
+def make_imu(msg_in, q, cov_world, gyro_corrected):
+    """sensor_msgs/Imu with the input's header, accel and accel covariance, our
+    orientation and covariance (row-major 3x3 about world axes) and the bias-corrected
+    angular velocity."""
+    out = Imu()
+    out.header = msg_in.header
+    out.orientation.x, out.orientation.y = float(q[0]), float(q[1])
+    out.orientation.z, out.orientation.w = float(q[2]), float(q[3])
+    out.orientation_covariance = [float(v) for v in np.ravel(cov_world)]
+    out.angular_velocity.x = float(gyro_corrected[0])
+    out.angular_velocity.y = float(gyro_corrected[1])
+    out.angular_velocity.z = float(gyro_corrected[2])
+    out.angular_velocity_covariance = msg_in.angular_velocity_covariance
+    out.linear_acceleration = msg_in.linear_acceleration
+    out.linear_acceleration_covariance = msg_in.linear_acceleration_covariance
+    return out
+
+
+def make_quaternion_stamped(header_stamp, frame_id, q):
+    """geometry_msgs/QuaternionStamped."""
+    out = QuaternionStamped()
+    out.header.stamp = header_stamp
+    out.header.frame_id = frame_id
+    out.quaternion.x, out.quaternion.y = float(q[0]), float(q[1])
+    out.quaternion.z, out.quaternion.w = float(q[2]), float(q[3])
+    return out
+
+
+def make_rpy(header_stamp, frame_id, rpy):
+    """geometry_msgs/Vector3Stamped holding roll, pitch, yaw in rad."""
+    out = Vector3Stamped()
+    out.header.stamp = header_stamp
+    out.header.frame_id = frame_id
+    out.vector.x, out.vector.y, out.vector.z = (float(v) for v in rpy)
+    return out
+
+
+def quaternion_of(msg):
+    """(4,) x, y, z, w of a geometry_msgs/QuaternionStamped or sensor_msgs/Imu."""
+    q = msg.quaternion if hasattr(msg, 'quaternion') else msg.orientation
+    return np.array([q.x, q.y, q.z, q.w])
+
+
+def diagnostic_status(name, hardware_id, level, message, values):
+    """diagnostic_msgs/DiagnosticStatus from a dict of values."""
+    st = DiagnosticStatus()
+    st.name = name
+    st.hardware_id = hardware_id
+    st.level = level
+    st.message = message
+    st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
+    return st

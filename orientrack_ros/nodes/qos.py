@@ -1,0 +1,30 @@
+"""QoS profiles of every publisher and subscription (REP-2003)."""
+
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_clock, qos_profile_sensor_data)
+
+#: first consumers of driver data: best effort, keep last 5 (accepts reliable publishers)
+SENSOR_IN = qos_profile_sensor_data
+
+#: our processed outputs: reliable, keep last 10
+OUTPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+#: environmental models (the panorama): latched for late joiners
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+
+#: replayed driver data when the bag records no QoS: reliable depth 10
+REPLAY_DEFAULT = OUTPUT
+
+#: /clock
+CLOCK = qos_profile_clock
+
+#: /diagnostics
+DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def describe(qos):
+    """Short text of a profile for start-up logs."""
+    return (f'{qos.reliability.name.lower()}/{qos.durability.name.lower()}'
+            f'/depth {qos.depth}')
