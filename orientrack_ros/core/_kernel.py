@@ -199,6 +199,7 @@ def detect(aux, gyro, accel, bias, dt, prm):
         gstd_max = 0.0
         off2 = 0.0
         arange2 = 0.0
+        stuck = False     # an output that repeats exactly: a live sensor always has noise
         for c in range(6):
             m = 0.0
             lo = np.inf
@@ -215,10 +216,12 @@ def detect(aux, gyro, accel, bias, dt, prm):
                     v += (aux[A_RING + k * 6 + c] - m) ** 2
                 gstd_max = max(gstd_max, math.sqrt(v / FROZEN_WINDOW))
                 off2 += (m - bias[c]) ** 2
+                if hi == lo:
+                    stuck = True
             else:
                 arange2 += (hi - lo) ** 2
         explained = math.sqrt(off2) * prm[P_GRAVITY] * dt * FROZEN_WINDOW
-        if (gstd_max <= prm[P_FROZEN_GYRO] and math.sqrt(off2) >= prm[P_FROZEN_OFFSET]
+        if (stuck and gstd_max <= prm[P_FROZEN_GYRO] and math.sqrt(off2) >= prm[P_FROZEN_OFFSET]
                 and math.sqrt(arange2) >= prm[P_FROZEN_ACCEL]
                 and math.sqrt(arange2) >= prm[P_FROZEN_RATIO] * explained):
             aux[A_FROZEN] = 1.0
@@ -413,8 +416,8 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
             innov[i] = zm[i] / zn - zbar[i]
         dx = K @ innov
         # covariance update valid for any gain
-        KPxz = K @ Pxz.T
-        Pp = Pp - KPxz - KPxz.T + K @ Pzz @ K.T
+        KPxz = K @ np.ascontiguousarray(Pxz.T)
+        Pp = Pp - KPxz - KPxz.T + K @ Pzz @ np.ascontiguousarray(K.T)
     elif an > 0.0:
         flags |= F_ACCEL_GATED
     qexp(dx[0], dx[1], dx[2], dq)
@@ -425,10 +428,10 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
             b[i] = bm[i] + dx[3 + i]
     # zero-rate update of the bias while at rest (linear: H = [0 I])
     if n == 6 and estimate_bias and (flags & F_REST) != 0 and not frozen:
-        Sb = Pp[3:, 3:].copy()
+        Sb = np.ascontiguousarray(Pp[3:, 3:])
         for i in range(3):
             Sb[i, i] += prm[P_REST_NOISE] ** 2
-        Kb = Pp[:, 3:] @ np.linalg.inv(Sb)
+        Kb = np.ascontiguousarray(Pp[:, 3:]) @ np.linalg.inv(Sb)
         innov = np.empty(3)
         for i in range(3):
             innov[i] = aux[A_LP_GYRO + i] - b[i]
@@ -439,7 +442,7 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
         qnormalize(q)
         for i in range(3):
             b[i] += dxb[3 + i]
-        Pp = Pp - Kb @ Pp[3:, :]
+        Pp = Pp - Kb @ np.ascontiguousarray(Pp[3:, :])
     for r in range(n):
         for c in range(n):
             P[r, c] = 0.5 * (Pp[r, c] + Pp[c, r])

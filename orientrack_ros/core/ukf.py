@@ -17,8 +17,8 @@ unit-norm constraint. One step:
    the bias, which makes the vertical gyro bias observable;
 6. ``P`` symmetrised; a factorisation failure is repaired and reported.
 
-A frozen gyro (all axes steady at a rate the accelerometer contradicts) is detected
-over a short window; while frozen the gyro is not integrated and the process noise is
+A frozen gyro (an output repeating exactly, all axes steady at a rate that cannot
+explain how much the accelerometer changes) is detected over a 10-sample window; while frozen the gyro is not integrated and the process noise is
 raised to ``gyro_fault_noise`` so the accelerometer re-anchors roll and pitch.
 """
 
@@ -257,6 +257,17 @@ class OrientationUKF:
         self.last_flags = int(self._step(self.q, self.b, self.P, gyro, accel, float(dt),
                                          self._prm, self.aux, self.params.estimate_bias))
         return self.last_flags
+
+    def warm_up(self):
+        """Compile the kernel now (numba compiles on first use, or loads its cache), so
+        the first real sample is not delayed. The state is left untouched."""
+        saved = (self.q, self.b, self.P, self.aux, self.last_flags)
+        n = 6 if self.params.estimate_bias else 3
+        self.q, self.b, self.P = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(n) * 1e-4
+        self.aux = np.zeros(K.N_AUX)
+        for _ in range(3):
+            self.step(0.01, np.zeros(3), np.array([0.0, 0.0, self.params.gravity]))
+        self.q, self.b, self.P, self.aux, self.last_flags = saved
 
     def covariance_world(self):
         """Orientation covariance (3, 3) about the world axes: R P R^T."""

@@ -1,7 +1,7 @@
 """QoS profiles of every publisher and subscription (REP-2003)."""
 
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                       qos_profile_clock, qos_profile_sensor_data)
+                       qos_profile_sensor_data)
 
 #: first consumers of driver data: best effort, keep last 5 (accepts reliable publishers)
 SENSOR_IN = qos_profile_sensor_data
@@ -17,8 +17,8 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 #: replayed driver data when the bag records no QoS: reliable depth 10
 REPLAY_DEFAULT = OUTPUT
 
-#: /clock
-CLOCK = qos_profile_clock
+#: /clock, as rclcpp's ClockQoS and what rclpy's TimeSource subscribes with
+CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 #: /diagnostics
 DIAGNOSTICS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)

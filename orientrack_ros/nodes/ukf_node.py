@@ -87,6 +87,9 @@ class UkfNode(Node):
                               'period of /diagnostics, s', 0.05, 3600.0, read_only=True)
         self._params = self._read_ukf_params()
         self.filter = OrientationUKF(self._params)
+        t0 = time.perf_counter()
+        self.filter.warm_up()
+        self.get_logger().info(f'filter kernel ready in {time.perf_counter() - t0:.2f} s')
         self.drops = DropCounter(self.get_logger())
         self.latency = LatencyStats()
         self.received = 0

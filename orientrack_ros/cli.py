@@ -1,0 +1,148 @@
+"""``orientrack``: the offline tools (calibration, the built-in demo).
+
+Each subcommand is also a Python function of this package; this module only parses
+arguments and prints.
+"""
+
+import argparse
+import glob
+import os
+import sys
+import time
+
+import numpy as np
+
+from .core.errors import OrientrackError
+
+
+def _progress(iterable, desc, total=None):
+    try:
+        from tqdm import tqdm
+        return tqdm(iterable, desc=desc, total=total, file=sys.stderr,
+                    disable=not sys.stderr.isatty())
+    except ImportError:  # pragma: no cover
+        return iterable
+
+
+def gyro_only(t, gyro, q0):
+    """Integrate the gyro alone from q0 (the seed's comparison curve)."""
+    from .core import quaternion as quat
+    out = np.empty((t.shape[0], 4))
+    q = np.asarray(q0, dtype=float)
+    out[0] = q
+    dts = np.diff(t)
+    steps = quat.from_rotvec(gyro[:-1] * dts[:, None])
+    for k in range(1, t.shape[0]):
+        q = quat.multiply(q, steps[k - 1])
+        out[k] = q
+    return quat.normalize(out)
+
+
+def cmd_demo(args):
+    """Built-in demo: the synthetic data set through the UKF, errors against the truth."""
+    from .core import estimate_orientation
+    from .core import quaternion as quat
+    from .core.metrics import orientation_errors
+    from .io.synth import SynthConfig, imu_samples
+    cfg = SynthConfig(duration=args.duration, imu_rate=args.rate, seed=args.seed)
+    d = imu_samples(cfg)
+    estimate_orientation(d['t'][:50], d['gyro'][:50], d['accel'][:50])  # compile once
+    t0 = time.perf_counter()
+    q = estimate_orientation(d['t'], d['gyro'], d['accel'])
+    per_step = (time.perf_counter() - t0) / d['t'].shape[0]
+    ukf = orientation_errors(q, d['q'])
+    gyr = orientation_errors(gyro_only(d['t'], d['gyro'], q[0]), d['q'])
+    acc = quat.tilt_from_accel(d['accel'])
+    acc_err = orientation_errors(acc, d['q'])
+    lines = [
+        '# orientrack demo: synthetic data set',
+        '',
+        f'{d["t"].shape[0]} IMU samples at {cfg.imu_rate:g} Hz over {cfg.duration:g} s, seed '
+        f'{cfg.seed}; errors after removing the constant heading offset (deg RMS).',
+        '',
+        '| estimator | total | inclination | heading |',
+        '|---|---|---|---|',
+        f'| orientrack UKF | {ukf.total:.2f} | {ukf.inclination:.2f} | {ukf.heading:.2f} |',
+        f'| gyro only | {gyr.total:.2f} | {gyr.inclination:.2f} | {gyr.heading:.2f} |',
+        f'| accelerometer tilt only | - | {acc_err.inclination:.2f} | - |',
+        '',
+        f'UKF time per step: {per_step * 1e6:.1f} us (batch, one thread).',
+    ]
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, 'report.md'), 'w') as f:
+        f.write('\n'.join(lines) + '\n')
+    print('\n'.join(lines))
+    print(f'\nwrote {os.path.join(args.out, "report.md")}')
+    return 0
+
+
+def cmd_calibrate(args):
+    """Fit an ESE 650 calibration on some sets, save it, report leave-one-out errors."""
+    from .core import estimate_orientation
+    from .core.calibration import estimate_time_offset, fit_calibration, interpolate_quat
+    from .core.metrics import orientation_errors
+    from .io.datasets import ese650_fitset, load_ese650, vicon_path_for
+    imus = sorted(args.imu) if args.imu else sorted(
+        glob.glob(os.path.join(args.data, 'imu', 'imuRaw*.mat')))
+    if not imus:
+        raise OrientrackError(f'no imuRaw*.mat files found (data {args.data!r})')
+    sets = [ese650_fitset(p, vicon_path_for(p)) for p in _progress(imus, 'reading')]
+    cal = fit_calibration(sets, model=args.model)
+    cal.to_json(args.output)
+    print(f'calibration fitted on {len(sets)} sets ({args.model}): gyro matrix '
+          f'{np.round(cal.gyro_matrix, 4).tolist()}, accel matrix '
+          f'{np.round(cal.accel_matrix, 4).tolist()}, accel offset '
+          f'{np.round(cal.accel_offset, 3).tolist()} m/s^2 -> {args.output}')
+    if args.loo and len(sets) > 1:
+        print('\nleave-one-out (calibrated on the other sets), RMS deg:')
+        print('| set | total | inclination | heading |')
+        print('|---|---|---|---|')
+        tot = []
+        for i, p in enumerate(imus):
+            c = fit_calibration([s for j, s in enumerate(sets) if j != i], model=args.model)
+            rec = load_ese650(p, c)
+            gt_t = rec.gt_t + c.time_offset
+            off = estimate_time_offset(rec.t, rec.gyro, gt_t, rec.gt_q)
+            gt = interpolate_quat(gt_t - off, rec.gt_q, rec.t)
+            e = orientation_errors(estimate_orientation(rec.t, rec.gyro, rec.accel), gt)
+            tot.append(e.total)
+            print(f'| {os.path.basename(p)} | {e.total:.2f} | {e.inclination:.2f} | '
+                  f'{e.heading:.2f} |')
+        print(f'| mean | {np.mean(tot):.2f} | | |')
+    return 0
+
+
+def build_parser():
+    """The argparse tree of ``orientrack``."""
+    p = argparse.ArgumentParser(prog='orientrack', description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest='cmd', required=True)
+    d = sub.add_parser('demo', help='run the built-in demo on the synthetic data set')
+    d.add_argument('--out', default='out/demo', help='output folder (default out/demo)')
+    d.add_argument('--duration', type=float, default=40.0, help='seconds of data')
+    d.add_argument('--rate', type=float, default=200.0, help='IMU rate, Hz')
+    d.add_argument('--seed', type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    c = sub.add_parser('calibrate', help='fit an ESE 650 calibration against Vicon')
+    c.add_argument('--data', default=os.path.join('..', 'shared', 'data', 'ese650'),
+                   help='folder with imu/ and vicon/ (default ../shared/data/ese650)')
+    c.add_argument('--imu', nargs='*', help='imuRawN.mat files to fit on (default: all)')
+    c.add_argument('--model', choices=['scale', 'full'], default='scale',
+                   help='scale: per-axis scales; full: scales and misalignment')
+    c.add_argument('-o', '--output', default='calibration.json', help='output JSON')
+    c.add_argument('--loo', action='store_true', help='report leave-one-out errors')
+    c.set_defaults(func=cmd_calibrate)
+    return p
+
+
+def main(argv=None):
+    """Entry point of ``orientrack``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except OrientrackError as e:
+        print(f'orientrack {args.cmd}: error: {e}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())

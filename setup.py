@@ -1,0 +1,33 @@
+"""ament_python package orientrack_ros."""
+
+import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'orientrack_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'benchmarks']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob.glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob.glob('launch/*.launch.py')),
+    ],
+    package_data={PACKAGE: ['py.typed']},
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='orientrack_ros developers',
+    maintainer_email='dev@orientrack.invalid',
+    description='Quaternion UKF orientation tracking, bag replay and live panoramas for ROS 2',
+    license='BSD-3-Clause',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'ukf_node = orientrack_ros.nodes.ukf_node:main',
+            'orientrack = orientrack_ros.cli:main',
+        ],
+    },
+)

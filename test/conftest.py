@@ -1,0 +1,14 @@
+"""Test set-up: the network rule and a ROS domain of this test run's own."""
+
+import os
+import sys
+
+# Network rule: localhost discovery only, and a domain no other run uses.
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+os.environ.setdefault('RCUTILS_COLORIZED_OUTPUT', '0')
+os.environ.setdefault('PYTHONUNBUFFERED', '1')
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, 'test'))
+DATA = os.environ.get('ORIENTRACK_DATA', os.path.join(os.path.dirname(ROOT), 'shared', 'data'))
