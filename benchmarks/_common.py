@@ -13,8 +13,9 @@ sys.path.insert(0, ROOT)
 from orientrack_ros.core import estimate_orientation  # noqa: E402
 from orientrack_ros.core.calibration import (  # noqa: E402
     estimate_time_offset, fit_calibration, interpolate_quat)
-from orientrack_ros.core.metrics import orientation_errors  # noqa: E402
-from orientrack_ros.io.datasets import ese650_fitset, load_broad, load_ese650  # noqa: E402
+from orientrack_ros.core.metrics import orientation_errors  # noqa: E402,F401
+from orientrack_ros.io.datasets import (  # noqa: E402
+    ese650_fitset, load_broad, load_ese650, vicon_path_for)
 
 DATA = os.environ.get('ORIENTRACK_DATA', os.path.join(os.path.dirname(ROOT), 'shared', 'data'))
 
@@ -80,7 +81,7 @@ FILTERS = [('orientrack UKF', run_ours), ('VQF', run_vqf), ('Fusion', run_fusion
 
 def have_data():
     """True if the shared data folder exists."""
-    return os.path.isdir(os.path.join(DATA, 'ese650')) or os.path.isdir(os.path.join(DATA, 'broad'))
+    return any(os.path.isdir(os.path.join(DATA, d)) for d in ('ese650', 'broad'))
 
 
 def ese650_recordings(model='scale'):
@@ -88,7 +89,7 @@ def ese650_recordings(model='scale'):
     imus = sorted(glob.glob(os.path.join(DATA, 'ese650', 'imu', 'imuRaw*.mat')))
     pairs = []
     for p in imus:
-        v = p.replace(os.sep + 'imu' + os.sep, os.sep + 'vicon' + os.sep).replace('imuRaw', 'viconRot')
+        v = vicon_path_for(p)
         if os.path.isfile(v):
             pairs.append((p, v))
     fitsets = [ese650_fitset(p, v) for p, v in pairs]

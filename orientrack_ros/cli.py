@@ -113,7 +113,7 @@ def cmd_calibrate(args):
 
 
 def build_parser():
-    """The argparse tree of ``orientrack``."""
+    """Build the argparse tree of ``orientrack``."""
     p = argparse.ArgumentParser(prog='orientrack', description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest='cmd', required=True)
     d = sub.add_parser('demo', help='run the built-in demo on the synthetic data set')

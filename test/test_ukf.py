@@ -104,7 +104,6 @@ def test_frozen_gyro_is_detected_and_not_integrated():
             frozen += 1
     assert frozen > 0.8 * (i1 - i0)
     # not flagged on the clean recording
-    q, = [estimate_orientation(d['t'], d['gyro'], d['accel'])]
     f2 = OrientationUKF(UKFParams())
     f2.initialise(initial_state(d['t'], d['gyro'], d['accel'], UKFParams()))
     clean = sum(bool(f2.step(d['t'][k] - d['t'][k - 1], d['gyro'][k], d['accel'][k]) & K.F_FROZEN)

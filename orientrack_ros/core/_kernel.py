@@ -231,8 +231,9 @@ def detect(aux, gyro, accel, bias, dt, prm):
 
 @njit(cache=True)
 def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
-    """Low-pass the accelerometer in a frame that turns with the gyro and return it in
-    body axes (out, m/s^2).
+    """Low-pass the accelerometer in a frame that turns with the gyro.
+
+    The result is written to ``out`` in body axes, m/s^2.
 
     Gravity is constant in the strapdown frame while linear accelerations of a body
     that goes nowhere average out, so the low-pass removes them without delaying the

@@ -1,5 +1,6 @@
-"""Calibration of raw IMU recordings (ADC counts) into SI units, and its fit against
-motion-capture ground truth.
+"""Calibration of raw IMU recordings (ADC counts) into SI units.
+
+Also its fit against motion-capture ground truth.
 
 The model, per sensor (counts ``c`` of one sample, already in x, y, z order)::
 
@@ -112,8 +113,10 @@ class ImuCalibration:
 
 
 def vicon_to_quat(rots, ts):
-    """Vicon rotation matrices (3, 3, M) and stamps to (M,) t and (M, 4) quaternions; rows
-    with NaN or a non-rotation matrix become NaN."""
+    """Convert Vicon rotation matrices (3, 3, M) and stamps to (M,) t, (M, 4) quaternions.
+
+    Rows with NaN or a non-rotation matrix become NaN.
+    """
     rots = np.asarray(rots, dtype=float)
     if rots.ndim != 3 or rots.shape[:2] != (3, 3):
         raise OrientrackError(f'rots must have shape (3, 3, M), got {rots.shape!r}')
@@ -130,8 +133,10 @@ def vicon_to_quat(rots, ts):
 
 
 def interpolate_quat(t_src, q_src, t):
-    """Slerp ``q_src`` (M, 4) at stamps ``t_src`` to stamps ``t``; NaN outside the range, at
-    NaN neighbours and across gaps longer than 0.1 s."""
+    """Slerp ``q_src`` (M, 4) at stamps ``t_src`` to stamps ``t``.
+
+    NaN outside the range, at NaN neighbours and across gaps longer than 0.1 s.
+    """
     t_src = np.asarray(t_src, dtype=float)
     t = np.asarray(t, dtype=float)
     idx = np.searchsorted(t_src, t, side='right') - 1
@@ -212,7 +217,7 @@ def _pairs(cal, s, window=5):
 
 
 def _frozen_mask(g_ds, window=10, std=0.012, offset=0.08):
-    """Samples inside a stretch where the gyro is stuck away from zero."""
+    """Mark the samples of stretches where the gyro is stuck away from zero."""
     n = g_ds.shape[0]
     bad = np.zeros(n, dtype=bool)
     for k in range(0, n - window):
@@ -223,8 +228,9 @@ def _frozen_mask(g_ds, window=10, std=0.012, offset=0.08):
 
 
 def fit_calibration(sets, model='scale', base=None):
-    """Fit gyro and accelerometer scale (and misalignment with ``model='full'``) against
-    Vicon on the given recordings.
+    """Fit gyro and accelerometer scale against Vicon on the given recordings.
+
+    With ``model='full'`` also the axis misalignment.
 
     :param sets: list of :class:`FitSet`.
     :param model: ``'scale'`` (diagonal matrices) or ``'full'`` (3x3 matrices).

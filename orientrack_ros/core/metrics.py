@@ -67,8 +67,10 @@ def _mean_quat(qs):
 
 
 def align(q_est, q_gt, body=False, iterations=5):
-    """Find the heading offset ``h`` (and body rotation ``c`` if ``body``) that best map
-    ``q_est`` onto ``q_gt``. Returns ``(heading_rad, c)`` with ``c`` (4,)."""
+    """Find the heading offset (and body rotation if ``body``) mapping q_est onto q_gt.
+
+    :returns: ``(heading_rad, c)`` with ``c`` (4,) the body-frame rotation.
+    """
     c = np.array([0.0, 0.0, 0.0, 1.0])
     yaw = 0.0
     for _ in range(iterations if body else 1):

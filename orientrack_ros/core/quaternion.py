@@ -32,7 +32,7 @@ def as_quat(q, name='q'):
 
 
 def normalize(q):
-    """Unit quaternions of shape (..., 4); the sign is made so that ``w >= 0``."""
+    """Normalise quaternions (..., 4) to unit length, with the sign making ``w >= 0``."""
     q = np.asarray(q, dtype=float)
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n == 0):
@@ -112,7 +112,7 @@ def to_matrix(q):
 
 
 def from_matrix(m):
-    """Unit quaternions (..., 4) of rotation matrices (..., 3, 3) (Shepperd's method)."""
+    """Convert rotation matrices (..., 3, 3) to unit quaternions (..., 4) (Shepperd)."""
     m = np.asarray(m, dtype=float)
     if m.shape[-2:] != (3, 3):
         raise OrientrackError(f'm must have shape (..., 3, 3), got {m.shape!r}')
@@ -149,7 +149,7 @@ def to_euler(q):
 
 
 def from_euler(rpy):
-    """Unit quaternions from roll, pitch, yaw (..., 3) in rad, ZYX intrinsic."""
+    """Convert roll, pitch, yaw (..., 3) in rad, ZYX intrinsic, to unit quaternions."""
     rpy = np.asarray(rpy, dtype=float)
     r, p, y = np.moveaxis(rpy * 0.5, -1, 0)
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)

@@ -18,7 +18,8 @@ unit-norm constraint. One step:
 6. ``P`` symmetrised; a factorisation failure is repaired and reported.
 
 A frozen gyro (an output repeating exactly, all axes steady at a rate that cannot
-explain how much the accelerometer changes) is detected over a 10-sample window; while frozen the gyro is not integrated and the process noise is
+explain how much the accelerometer changes) is detected over a 10-sample window;
+while frozen the gyro is not integrated and the process noise is
 raised to ``gyro_fault_noise`` so the accelerometer re-anchors roll and pitch.
 """
 
@@ -89,7 +90,7 @@ class UKFParams:
         return cls(**kwargs)
 
     def as_vector(self):
-        """The float vector the compiled kernel reads."""
+        """Return the float vector the compiled kernel reads."""
         v = np.empty(K.N_PRM)
         v[K.P_GYRO_NOISE] = self.gyro_noise
         v[K.P_BIAS_NOISE] = self.bias_noise
@@ -152,7 +153,7 @@ def check_imu_arrays(t, gyro, accel):
 
 
 def initial_state(t, gyro, accel, params):
-    """Initial orientation, bias and covariance from the first ``init_duration`` seconds.
+    """Find the initial orientation, bias and covariance from the first seconds.
 
     At rest (gyro and accel spread below the rest thresholds) the bias is the mean gyro
     and the tilt comes from the mean accelerometer. Otherwise the bias starts at zero
@@ -168,7 +169,8 @@ def initial_state(t, gyro, accel, params):
         g.shape[0] >= 5
         and np.all(np.std(g, axis=0) < params.rest_gyro)
         and np.all(np.std(a, axis=0) < params.rest_accel)
-        and abs(np.linalg.norm(a.mean(axis=0)) - params.gravity) < params.accel_gate * params.gravity)
+        and abs(np.linalg.norm(a.mean(axis=0)) - params.gravity)
+        < params.accel_gate * params.gravity)
     n = 6 if params.estimate_bias else 3
     P = np.zeros((n, n))
     if at_rest:
@@ -259,8 +261,10 @@ class OrientationUKF:
         return self.last_flags
 
     def warm_up(self):
-        """Compile the kernel now (numba compiles on first use, or loads its cache), so
-        the first real sample is not delayed. The state is left untouched."""
+        """Compile the kernel now, so the first real sample is not delayed.
+
+        numba compiles on first use, or loads its cache. The state is left untouched.
+        """
         saved = (self.q, self.b, self.P, self.aux, self.last_flags)
         n = 6 if self.params.estimate_bias else 3
         self.q, self.b, self.P = np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.eye(n) * 1e-4

@@ -1,5 +1,7 @@
-"""Vectorised numpy implementation of the UKF step: the reference the compiled kernel is
-tested against. Same arguments and in-place semantics as :func:`._kernel.ukf_step`.
+"""Vectorised numpy implementation of the UKF step.
+
+The reference the compiled kernel is tested against. Same arguments and in-place
+semantics as :func:`._kernel.ukf_step`.
 """
 
 import numpy as np

@@ -46,7 +46,7 @@ def load_mat(path, required):
 
 
 def ese650_fitset(imu_path, vicon_path):
-    """A :class:`FitSet` (raw counts + Vicon) for calibration."""
+    """Read a :class:`FitSet` (raw counts + Vicon) for calibration."""
     d = load_mat(imu_path, ['vals', 'ts'])
     v = load_mat(vicon_path, ['rots', 'ts'])
     return FitSet(vals=d['vals'].astype(float), ts=d['ts'].ravel().astype(float),
@@ -55,14 +55,14 @@ def ese650_fitset(imu_path, vicon_path):
 
 
 def vicon_path_for(imu_path):
-    """The Vicon file that belongs to ``.../imu/imuRawN.mat`` (``.../vicon/viconRotN.mat``)."""
+    """Return the Vicon file of ``.../imu/imuRawN.mat``: ``.../vicon/viconRotN.mat``."""
     d, base = os.path.split(os.path.abspath(imu_path))
     num = base.replace('imuRaw', '').replace('.mat', '')
     return os.path.join(os.path.dirname(d), 'vicon', f'viconRot{num}.mat')
 
 
 def cam_path_for(imu_path):
-    """The camera file that belongs to ``imuRawN.mat`` (``.../cam/camN.mat``)."""
+    """Return the camera file that belongs to ``imuRawN.mat`` (``.../cam/camN.mat``)."""
     d, base = os.path.split(os.path.abspath(imu_path))
     num = base.replace('imuRaw', '').replace('.mat', '')
     return os.path.join(os.path.dirname(d), 'cam', f'cam{num}.mat')

@@ -1,28 +1,35 @@
-"""Pieces every node shares: drop counting with throttled logs, latency statistics,
-the ``main()`` shape."""
+"""Pieces every node shares.
+
+Drop counting with throttled logs, latency statistics, the ``main()`` shape.
+"""
 
 import collections
+import math
 import signal
 import sys
+import time
 
 import numpy as np
 
 
 class DropCounter:
-    """Counts dropped inputs by reason and logs each reason throttled."""
+    """Counts dropped inputs by reason and logs each reason at most every throttle_sec."""
 
     def __init__(self, logger, throttle_sec=5.0):
         self.counts = collections.Counter()
         self._logger = logger
         self._throttle = throttle_sec
+        self._last_log = {}
 
     def drop(self, reason, detail=''):
-        """Count one drop of ``reason`` and warn (throttled per call site)."""
+        """Count one drop of ``reason`` and warn (throttled per reason)."""
         self.counts[reason] += 1
-        self._logger.warning(
-            f'dropped input ({reason}){": " + detail if detail else ""}; '
-            f'{self.counts[reason]} so far',
-            throttle_duration_sec=self._throttle)
+        now = time.monotonic()
+        if now - self._last_log.get(reason, -math.inf) >= self._throttle:
+            self._last_log[reason] = now
+            self._logger.warning(
+                f'dropped input ({reason}){": " + detail if detail else ""}; '
+                f'{self.counts[reason]} so far')
 
     def total(self):
         """All drops."""

@@ -40,9 +40,11 @@ def imu_fields_marked_absent(msg):
 
 
 def make_imu(msg_in, q, cov_world, gyro_corrected):
-    """sensor_msgs/Imu with the input's header, accel and accel covariance, our
-    orientation and covariance (row-major 3x3 about world axes) and the bias-corrected
-    angular velocity."""
+    """Build the output sensor_msgs/Imu.
+
+    It has the input's header, accel and accel covariance, our orientation and its
+    covariance (row-major 3x3 about world axes) and the bias-corrected angular velocity.
+    """
     out = Imu()
     out.header = msg_in.header
     out.orientation.x, out.orientation.y = float(q[0]), float(q[1])

@@ -17,7 +17,7 @@ def declare(node, name, default, description, lo=None, hi=None, read_only=False)
 
 
 def result(ok, reason=''):
-    """SetParametersResult for on-set callbacks."""
+    """Build the SetParametersResult of an on-set callback."""
     return SetParametersResult(successful=ok, reason=reason)
 
 

@@ -1,10 +1,9 @@
 """ukf_node: raw IMU (``imu/data_raw``) in, orientation (``imu/data``, ``orientation``) out."""
 
 import time
-from dataclasses import fields, replace
+from dataclasses import fields
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node

@@ -1,0 +1,95 @@
+"""The package as ROS users get it: colcon build, ament index, executables, linters, and a
+core that imports without ROS."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+from rosutil import VENV_BIN
+
+PKG = 'orientrack_ros'
+
+
+@pytest.fixture(scope='module')
+def colcon_install(tmp_path_factory):
+    base = tmp_path_factory.mktemp('ws')
+    colcon = os.path.join(VENV_BIN, 'colcon')
+    r = subprocess.run([colcon, '--log-base', str(base / 'log'), 'build', '--base-paths', ROOT,
+                        '--build-base', str(base / 'build'), '--install-base',
+                        str(base / 'install')], cwd=base, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return base / 'install' / PKG
+
+
+def test_colcon_build_installs_what_ros2_run_needs(colcon_install):
+    inst = colcon_install
+    for exe in ('ukf_node', 'orientrack'):
+        p = inst / 'lib' / PKG / exe
+        assert p.is_file() and os.access(p, os.X_OK), p
+    assert (inst / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
+    assert (inst / 'share' / PKG / 'package.xml').is_file()
+    assert (inst / 'share' / PKG / 'config' / 'ukf_node.yaml').is_file()
+
+
+def test_ament_index_finds_the_colcon_install(colcon_install):
+    prefix = str(colcon_install)
+    env = dict(os.environ, AMENT_PREFIX_PATH=prefix)
+    code = ('from ament_index_python.packages import get_package_share_directory, '
+            'get_package_prefix; import os;'
+            f'print(get_package_share_directory("{PKG}")); print(get_package_prefix("{PKG}"))')
+    r = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[0] == os.path.join(prefix, 'share', PKG)
+
+
+def test_colcon_installed_node_starts_and_stops(colcon_install, tmp_path):
+    import signal
+    site = next((colcon_install / 'lib').glob('python3*/site-packages'))
+    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(colcon_install))
+    exe = colcon_install / 'lib' / PKG / 'ukf_node'
+    params = colcon_install / 'share' / PKG / 'config' / 'ukf_node.yaml'
+    log = open(tmp_path / 'out.txt', 'w')
+    p = subprocess.Popen([str(exe), '--ros-args', '--params-file', str(params)], env=env,
+                         stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    import time
+    end = time.time() + 30
+    text = ''
+    while time.time() < end and 'subscribed' not in text:
+        time.sleep(0.1)
+        text = (tmp_path / 'out.txt').read_text()
+    os.killpg(p.pid, signal.SIGINT)
+    assert p.wait(15) == 0
+    assert 'subscribed /imu/data_raw' in text, text
+    assert str(site) in subprocess.run(
+        [sys.executable, '-c', 'import orientrack_ros, os; print(orientrack_ros.__file__)'],
+        env=env, capture_output=True, text=True, cwd=tmp_path).stdout
+
+
+def test_core_and_io_import_without_ros():
+    code = ('import sys; sys.modules["rclpy"] = None\n'
+            'import orientrack_ros.core, orientrack_ros.core.calibration, '
+            'orientrack_ros.core.metrics, orientrack_ros.io.datasets, orientrack_ros.io.synth\n'
+            'from orientrack_ros.core import estimate_orientation\n'
+            'assert not any(m.startswith("rclpy") for m in sys.modules if sys.modules[m])\n'
+            'print("ok")')
+    r = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == 'ok', r.stderr
+
+
+def test_flake8_99_columns():
+    r = subprocess.run([sys.executable, '-m', 'flake8', '--max-line-length', '99',
+                        'orientrack_ros', 'test', 'benchmarks', 'setup.py'],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_pep257_docstrings():
+    # the ament_pep257 defaults
+    ignore = 'D100,D101,D102,D103,D104,D105,D106,D107'
+    r = subprocess.run([sys.executable, '-m', 'pydocstyle', '--convention=pep257',
+                        f'--add-ignore={ignore}', 'orientrack_ros'],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -1,0 +1,180 @@
+"""ukf_node in its own process, talked to over DDS on localhost."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import QuaternionStamped
+from rosutil import NodeProcess, Spinner, diagnostics_values, imu_msg, stamp_of
+from sensor_msgs.msg import Imu
+from std_srvs.srv import Trigger
+
+from orientrack_ros.core import quaternion as quat
+from orientrack_ros.core.metrics import orientation_errors
+from orientrack_ros.io.synth import SynthConfig, imu_samples
+
+
+@pytest.fixture
+def graph(tmp_path):
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2'],
+                       log_dir=str(tmp_path))
+    peer = Spinner()
+    g = {
+        'node': node, 'peer': peer,
+        'imu': peer.collect(Imu, 'imu/data'),
+        'q': peer.collect(QuaternionStamped, 'orientation'),
+        'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+        'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 10),
+    }
+    assert peer.wait_for_subscriber(g['pub']), node.output()
+    assert peer.wait_for(lambda: g['diag'], 20), node.output()
+    yield g
+    peer.close()
+    code = node.stop()
+    assert code == 0, node.output()
+
+
+def send(g, t, gyro, accel, pace=0.0015):
+    for k in range(len(t)):
+        g['pub'].publish(imu_msg(t[k], gyro[k], accel[k]))
+        time.sleep(pace)
+
+
+def diag(g):
+    return diagnostics_values(g['diag'], 'orientation filter')
+
+
+def test_orientation_over_dds_matches_truth(graph):
+    g = graph
+    d = imu_samples(SynthConfig(duration=12.0, imu_rate=200.0, seed=1))
+    t = d['t'] + 1000.0
+    send(g, t, d['gyro'], d['accel'])
+    n_init = int(np.sum(t - t[0] < 1.0)) + 1
+    expected = len(t) - n_init
+    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+    # same stamps as the input, in order, frame ids as documented
+    stamps = np.array([stamp_of(m) for m in g['q']])
+    assert np.all(np.diff(stamps) > 0)
+    assert g['q'][0].header.frame_id == 'odom' and g['imu'][0].header.frame_id == 'imu_link'
+    idx = np.searchsorted(t, stamps - 1e-7)
+    q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                  for m in g['q']])
+    err = orientation_errors(q, d['q'][idx])
+    assert err.total < 2.0, err
+    # imu/data: covariance present, symmetric, positive; angular velocity bias-corrected
+    m = g['imu'][-1]
+    cov = np.array(m.orientation_covariance).reshape(3, 3)
+    assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    k = idx[-1]
+    corrected = np.array([m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z])
+    assert np.linalg.norm(corrected - (d['gyro'][k] - d['bias'][k])) < 0.01
+
+
+def test_bad_input_is_counted_by_reason_and_the_node_keeps_working(graph):
+    g = graph
+    d = imu_samples(SynthConfig(duration=4.0, imu_rate=100.0, seed=2))
+    t = d['t'] + 50.0
+    send(g, t[:200], d['gyro'][:200], d['accel'][:200], pace=0.003)
+    assert g['peer'].wait_for(lambda: len(g['q']) > 50, 10)
+    last = t[199]
+    bad = []
+    m = imu_msg(last + 0.01, [math.nan, 0, 0], [0, 0, 9.8])
+    bad.append(m)
+    bad.append(imu_msg(last + 0.02, [0, 0, 0], [math.inf, 0, 9.8]))
+    bad.append(imu_msg(last + 0.03, [0, 0, 0], [0, 0, 0]))
+    bad.append(imu_msg(last + 0.04, [0, 0, 0], [0, 0, 1e6]))
+    bad.append(imu_msg(last, d['gyro'][199], d['accel'][199]))           # duplicate stamp
+    bad.append(imu_msg(last - 0.05, d['gyro'][199], d['accel'][199]))    # slightly backwards
+    m = imu_msg(last + 0.05, [0, 0, 0], [0, 0, 9.8])
+    m.angular_velocity_covariance[0] = -1.0
+    bad.append(m)
+    bad.append(imu_msg(0.0, [0, 0, 0], [0, 0, 9.8]))                      # zero stamp
+    for m in bad:
+        g['pub'].publish(m)
+        time.sleep(0.01)
+    before = len(g['q'])
+    send(g, t[200:], d['gyro'][200:], d['accel'][200:], pace=0.003)
+    assert g['node'].alive(), g['node'].output()
+    assert g['peer'].wait_for(lambda: len(g['q']) >= before + 190, 10)
+
+    def counted():
+        v = diag(g)
+        return v if v.get('drops.non_finite') == '2' else None
+    v = g['peer'].wait_for(counted, 5)
+    assert v, diag(g)
+    for reason in ('zero_accel', 'absurd_value', 'duplicate_stamp', 'stamp_backwards',
+                   'field_not_provided', 'zero_stamp'):
+        assert v.get(f'drops.{reason}') == '1', (reason, v)
+    assert v['dropped'] == '8'
+    q = g['q'][-1].quaternion
+    assert all(math.isfinite(x) for x in (q.x, q.y, q.z, q.w))
+    out = g['node'].output()
+    assert 'dropped input (non_finite)' in out and 'dropped input (duplicate_stamp)' in out
+
+
+def test_backward_time_jump_resets_like_a_bag_loop(graph):
+    g = graph
+    d = imu_samples(SynthConfig(duration=3.0, imu_rate=100.0, seed=4))
+    send(g, d['t'] + 10.0, d['gyro'], d['accel'], pace=0.003)
+    assert g['peer'].wait_for(lambda: len(g['q']) > 150, 10)
+    n1 = len(g['q'])
+    send(g, d['t'] + 10.0, d['gyro'], d['accel'], pace=0.003)   # the loop starts over
+    assert g['peer'].wait_for(lambda: len(g['q']) > n1 + 150, 10)
+    assert g['node'].wait_for_output('time jumped back', 5), g['node'].output()
+    assert g['peer'].wait_for(lambda: diag(g).get('resets') == '1', 5), diag(g)
+    stamps = [stamp_of(m) for m in g['q']]
+    # the second pass was re-initialised: its first output comes after its init window
+    second = stamps[n1:]
+    assert second[0] >= 11.0 - 1e-6
+
+
+def test_reset_service_and_parameter_validation(graph):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    g = graph
+    peer = g['peer']
+    cli = peer.node.create_client(Trigger, '/ukf_node/reset')
+    assert cli.wait_for_service(10)
+    fut = cli.call_async(Trigger.Request())
+    res = peer.wait_for(lambda: fut.done() and fut.result(), 10)
+    assert res.success and 'reset' in res.message
+    assert g['node'].wait_for_output('~/reset service called', 5)
+    pc = peer.node.create_client(SetParameters, '/ukf_node/set_parameters')
+    assert pc.wait_for_service(10)
+
+    def set_param(name, value):
+        p = Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                      double_value=value))
+        f = pc.call_async(SetParameters.Request(parameters=[p]))
+        return peer.wait_for(lambda: f.done() and f.result(), 10).results[0]
+
+    r = set_param('accel_noise', -1.0)
+    assert not r.successful
+    r = set_param('accel_noise', 0.08)
+    assert r.successful, r.reason
+    assert g['node'].wait_for_output("parameters updated: ['accel_noise']", 5)
+
+
+def test_sigterm_exits_zero(tmp_path):
+    node = NodeProcess('ukf_node', log_dir=str(tmp_path))
+    assert node.wait_for_output('subscribed', 20), node.output()
+    import signal
+    assert node.stop(signal.SIGTERM) == 0, node.output()
+
+
+def test_relative_names_follow_namespace_and_remaps(tmp_path):
+    node = NodeProcess('ukf_node', ['--ros-args', '-r', '__ns:=/robot1',
+                                    '-r', 'imu/data_raw:=imu0/raw'], log_dir=str(tmp_path))
+    try:
+        assert node.wait_for_output('subscribed /robot1/imu0/raw', 20), node.output()
+        assert '/robot1/imu/data, /robot1/orientation' in node.output()
+    finally:
+        assert node.stop() == 0
+
+
+def test_quaternion_helper_consistency():
+    # the node publishes x, y, z, w: the same order as the core
+    q = quat.from_euler([0.1, 0.2, 0.3])
+    assert q.shape == (4,) and abs(q[3]) > 0.9
