@@ -3,11 +3,11 @@
 ukf_node:
   ros__parameters:
     # process noise, rad/sqrt(s) (angle random walk) [1e-06, 10.0]
-    gyro_noise: 0.005
+    gyro_noise: 0.01
     # gyro bias random walk, rad/s/sqrt(s) [1e-09, 1.0]
-    bias_noise: 0.0002
+    bias_noise: 5e-05
     # noise of the measured gravity direction, rad [0.0001, 3.0]
-    accel_noise: 0.05
+    accel_noise: 0.1
     # skip the accel update when ||a|-g|/g exceeds this [0.001, 10.0]
     accel_gate: 0.5
     # relative |a| deviation at which the accel noise doubles [0.001, 10.0]
@@ -68,5 +68,9 @@ ukf_node:
     min_accel: 0.1
     # |gyro| above this (rad/s) is dropped [1, 1e4]
     max_gyro: 70.0
+    # QoS reliability of imu/data_raw: best_effort (sensor data) or reliable (read-only)
+    input_reliability: "best_effort"
+    # QoS depth of imu/data_raw (read-only) [1, 10000]
+    input_depth: 5
     # period of /diagnostics, s (read-only) [0.05, 3600]
     diagnostics_period: 1.0

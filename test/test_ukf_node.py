@@ -18,7 +18,10 @@ from orientrack_ros.io.synth import SynthConfig, imu_samples
 
 @pytest.fixture
 def graph(tmp_path):
-    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2'],
+    # reliable input so that a loaded CI machine cannot lose samples at the DDS level
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable',
+                                    '-p', 'input_depth:=1000'],
                        log_dir=str(tmp_path))
     peer = Spinner()
     g = {
@@ -26,7 +29,7 @@ def graph(tmp_path):
         'imu': peer.collect(Imu, 'imu/data'),
         'q': peer.collect(QuaternionStamped, 'orientation'),
         'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-        'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 10),
+        'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000),
     }
     assert peer.wait_for_subscriber(g['pub']), node.output()
     assert peer.wait_for(lambda: g['diag'], 20), node.output()

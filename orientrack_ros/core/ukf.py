@@ -38,9 +38,9 @@ GRAVITY = 9.80665
 class UKFParams:
     """Tunables of :class:`OrientationUKF`, with units. Defaults suit MEMS IMUs at 100-1000 Hz."""
 
-    gyro_noise: float = 0.005         #: rad/sqrt(s), process noise (angle random walk)
-    bias_noise: float = 2e-4          #: rad/s/sqrt(s), gyro bias random walk
-    accel_noise: float = 0.05         #: rad, noise of the measured gravity direction
+    gyro_noise: float = 0.01          #: rad/sqrt(s), process noise (angle random walk)
+    bias_noise: float = 5e-5          #: rad/s/sqrt(s), gyro bias random walk
+    accel_noise: float = 0.1          #: rad, noise of the measured gravity direction
     accel_gate: float = 0.5           #: | |a| - g | / g above which the accel update is skipped
     accel_adapt: float = 0.2          #: relative deviation at which the accel noise doubles
     gravity: float = GRAVITY          #: m/s^2

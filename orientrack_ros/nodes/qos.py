@@ -6,6 +6,15 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 #: first consumers of driver data: best effort, keep last 5 (accepts reliable publishers)
 SENSOR_IN = qos_profile_sensor_data
 
+
+def sensor_input(reliability='best_effort', depth=5):
+    """Subscription profile for driver data: sensor data by default, reliable on request."""
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      durability=DurabilityPolicy.VOLATILE,
+                      reliability=(ReliabilityPolicy.BEST_EFFORT if reliability == 'best_effort'
+                                   else ReliabilityPolicy.RELIABLE))
+
+
 #: our processed outputs: reliable, keep last 10
 OUTPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
