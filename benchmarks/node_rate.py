@@ -67,11 +67,15 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument('--seconds', type=float, default=60.0)
     ap.add_argument('--rate', type=float, default=1000.0)
+    ap.add_argument('--reliable', action='store_true',
+                    help='run ukf_node with input_reliability:=reliable, input_depth:=100')
     args = ap.parse_args()
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import Imu
-    node_p = subprocess.Popen([os.path.join(BIN, 'ukf_node')], start_new_session=True,
+    extra = (['--ros-args', '-p', 'input_reliability:=reliable', '-p', 'input_depth:=100']
+             if args.reliable else [])
+    node_p = subprocess.Popen([os.path.join(BIN, 'ukf_node'), *extra], start_new_session=True,
                               stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     rclpy.init()
     node = rclpy.create_node('rate_listener')
