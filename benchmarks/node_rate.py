@@ -109,7 +109,8 @@ def main():
     lat_ms = np.array(lat) * 1e3
     print(f'publisher: {sent}')
     print(f'ukf_node: received {vals.get("received")}, published {vals.get("published")}, '
-          f'dropped {vals.get("dropped")} (first {n_init} samples initialise, unpublished)')
+          f'dropped {vals.get("dropped")}, missing upstream {vals.get("missing_input_samples")} '
+          f'(first {n_init} samples initialise, unpublished)')
     print(f'listener got {len(lat)} of {n_sent - n_init} expected on imu/data')
     print(f'node receive->publish latency ms: p50 {vals.get("latency_p50_ms")}, '
           f'p99 {vals.get("latency_p99_ms")}, max {vals.get("latency_max_ms")}')

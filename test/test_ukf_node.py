@@ -98,9 +98,11 @@ def test_bad_input_is_counted_by_reason_and_the_node_keeps_working(graph):
         g['pub'].publish(m)
         time.sleep(0.01)
     before = len(g['q'])
-    send(g, t[200:], d['gyro'][200:], d['accel'][200:], pace=0.003)
+    # three samples lost upstream: the node infers them from the stamps
+    keep = np.r_[200:250, 253:len(t)]
+    send(g, t[keep], d['gyro'][keep], d['accel'][keep], pace=0.003)
     assert g['node'].alive(), g['node'].output()
-    assert g['peer'].wait_for(lambda: len(g['q']) >= before + 190, 10)
+    assert g['peer'].wait_for(lambda: len(g['q']) >= before + 187, 10)
 
     def counted():
         v = diag(g)
@@ -111,6 +113,7 @@ def test_bad_input_is_counted_by_reason_and_the_node_keeps_working(graph):
                    'field_not_provided', 'zero_stamp'):
         assert v.get(f'drops.{reason}') == '1', (reason, v)
     assert v['dropped'] == '8'
+    assert v['missing_input_samples'] == '3', v
     q = g['q'][-1].quaternion
     assert all(math.isfinite(x) for x in (q.x, q.y, q.z, q.w))
     out = g['node'].output()
