@@ -246,7 +246,7 @@ class UkfNode(Node):
     def _track_gaps(self, dt):
         """Infer samples lost before the node (DDS, driver) from stamp gaps."""
         nom = self._nominal_dt
-        if nom is not None and dt > 1.5 * nom:
+        if nom is not None and dt > 1.9 * nom:   # well past stamp jitter
             lost = int(round(dt / nom)) - 1
             self.missing_samples += lost
             self.get_logger().warning(
