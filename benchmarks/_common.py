@@ -11,8 +11,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from orientrack_ros.core import estimate_orientation  # noqa: E402
-from orientrack_ros.core.calibration import (  # noqa: E402
-    estimate_time_offset, fit_calibration, interpolate_quat)
+from orientrack_ros.core.calibration import fit_calibration  # noqa: E402
 from orientrack_ros.core.metrics import orientation_errors  # noqa: E402,F401
 from orientrack_ros.io.datasets import (  # noqa: E402
     ese650_fitset, load_broad, load_ese650, vicon_path_for)
@@ -96,10 +95,7 @@ def ese650_recordings(model='scale'):
     for i, (p, v) in enumerate(pairs):
         cal = fit_calibration([s for j, s in enumerate(fitsets) if j != i], model=model)
         rec = load_ese650(p, cal, vicon_path=v)
-        # the clock offset is a property of the recording: estimate it on this set
-        gt_t = rec.gt_t + cal.time_offset
-        off = estimate_time_offset(rec.t, rec.gyro, gt_t, rec.gt_q)
-        gt = interpolate_quat(gt_t - off, rec.gt_q, rec.t)
+        gt = rec.ground_truth_at_imu()
         yield os.path.basename(p).replace('.mat', ''), rec, gt, None, False
 
 

@@ -79,7 +79,7 @@ def cmd_demo(args):
 def cmd_calibrate(args):
     """Fit an ESE 650 calibration on some sets, save it, report leave-one-out errors."""
     from .core import estimate_orientation
-    from .core.calibration import estimate_time_offset, fit_calibration, interpolate_quat
+    from .core.calibration import fit_calibration
     from .core.metrics import orientation_errors
     from .io.datasets import ese650_fitset, load_ese650, vicon_path_for
     imus = sorted(args.imu) if args.imu else sorted(
@@ -101,9 +101,7 @@ def cmd_calibrate(args):
         for i, p in enumerate(imus):
             c = fit_calibration([s for j, s in enumerate(sets) if j != i], model=args.model)
             rec = load_ese650(p, c)
-            gt_t = rec.gt_t + c.time_offset
-            off = estimate_time_offset(rec.t, rec.gyro, gt_t, rec.gt_q)
-            gt = interpolate_quat(gt_t - off, rec.gt_q, rec.t)
+            gt = rec.ground_truth_at_imu()
             e = orientation_errors(estimate_orientation(rec.t, rec.gyro, rec.accel), gt)
             tot.append(e.total)
             print(f'| {os.path.basename(p)} | {e.total:.2f} | {e.inclination:.2f} | '

@@ -148,8 +148,7 @@ ESE = os.path.join(DATA, 'ese650')
 
 @pytest.mark.skipif(not os.path.isdir(ESE), reason=f'real data not found at {ESE}')
 def test_real_ese650_set_calibrated_on_the_others():
-    from orientrack_ros.core.calibration import (estimate_time_offset, fit_calibration,
-                                                 interpolate_quat)
+    from orientrack_ros.core.calibration import fit_calibration
     from orientrack_ros.io.datasets import ese650_fitset, load_ese650
     fit = [ese650_fitset(f'{ESE}/imu/imuRaw{i}.mat', f'{ESE}/vicon/viconRot{i}.mat')
            for i in (1, 2, 4, 5)]
@@ -157,10 +156,8 @@ def test_real_ese650_set_calibrated_on_the_others():
     # the README's per-axis gyro scale errors, found by the fit
     np.testing.assert_allclose(np.diag(cal.gyro_matrix), [0.91, 0.95, 1.04], atol=0.02)
     rec = load_ese650(f'{ESE}/imu/imuRaw3.mat', cal)
-    gt_t = rec.gt_t + cal.time_offset
-    off = estimate_time_offset(rec.t, rec.gyro, gt_t, rec.gt_q)
-    assert 0.0 <= off <= 0.03
-    gt = interpolate_quat(gt_t - off, rec.gt_q, rec.t)
+    assert 0.0 <= rec.clock_offset <= 0.03
+    gt = rec.ground_truth_at_imu()
     err = orientation_errors(estimate_orientation(rec.t, rec.gyro, rec.accel), gt)
     assert err.total < 2.0, err
 

@@ -6,7 +6,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..core.calibration import FitSet, ImuCalibration, vicon_to_quat
+from ..core.calibration import (FitSet, ImuCalibration, estimate_time_offset,
+                                interpolate_quat, vicon_to_quat)
 from ..core.errors import OrientrackError
 
 
@@ -23,6 +24,13 @@ class Recording:
     mask: Optional[np.ndarray] = None  #: (N,) bool, samples to score (BROAD 'movement')
     cam: Optional[np.ndarray] = None   #: (H, W, 3, K) uint8
     cam_t: Optional[np.ndarray] = None  #: (K,) s
+    clock_offset: float = 0.0          #: s, ground-truth stamp minus IMU stamp (removed)
+
+    def ground_truth_at_imu(self):
+        """Ground truth (N, 4) slerped at the IMU stamps; NaN where there is none."""
+        if self.gt_q is None:
+            raise OrientrackError(f'{self.name!r} has no ground truth')
+        return interpolate_quat(self.gt_t, self.gt_q, self.t)
 
 
 def load_mat(path, required):
@@ -84,8 +92,10 @@ def load_ese650(imu_path, calibration=None, vicon_path=None, cam_path=None):
     if os.path.isfile(vicon_path):
         v = load_mat(vicon_path, ['rots', 'ts'])
         gt_t, gt_q = vicon_to_quat(v['rots'], v['ts'])
-        # move ground truth onto the IMU clock
-        rec.gt_t, rec.gt_q = gt_t - cal.time_offset, gt_q
+        # the clock offset is a property of the recording: estimate it here and move
+        # the ground truth onto the IMU clock
+        rec.clock_offset = estimate_time_offset(t, gyro, gt_t, gt_q)
+        rec.gt_t, rec.gt_q = gt_t - rec.clock_offset, gt_q
     cam_path = cam_path or cam_path_for(imu_path)
     if os.path.isfile(cam_path):
         c = load_mat(cam_path, ['cam', 'ts'])
