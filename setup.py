@@ -16,7 +16,7 @@ setup(
         ('share/' + PACKAGE + '/config', glob.glob('config/*.yaml')),
         ('share/' + PACKAGE + '/launch', glob.glob('launch/*.launch.py')),
     ],
-    package_data={PACKAGE: ['py.typed']},
+    package_data={PACKAGE: ['py.typed', 'data/*.json']},
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='orientrack_ros developers',
@@ -27,6 +27,8 @@ setup(
     entry_points={
         'console_scripts': [
             'ukf_node = orientrack_ros.nodes.ukf_node:main',
+            'bag_replay = orientrack_ros.nodes.bag_replay:main',
+            'mosaic_node = orientrack_ros.nodes.mosaic_node:main',
             'orientrack = orientrack_ros.cli:main',
         ],
     },

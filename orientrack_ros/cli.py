@@ -110,6 +110,74 @@ def cmd_calibrate(args):
     return 0
 
 
+def _progress_fn(desc_default):
+    def fn(it, desc=None, total=None):
+        return _progress(it, desc or desc_default, total)
+    return fn
+
+
+def cmd_import_ese650(args):
+    """ESE 650 .mat files -> rosbag2 bag."""
+    from .io.importers import import_ese650
+    cal = args.calibration
+    s = import_ese650(args.imu, args.output, calibration=cal, hfov_deg=args.hfov,
+                      storage=args.storage, overwrite=args.overwrite,
+                      progress=_progress_fn('ese650'))
+    print(s.text())
+    return 0
+
+
+def cmd_import_broad(args):
+    """BROAD trial .mat -> rosbag2 bag."""
+    from .io.importers import import_broad
+    s = import_broad(args.trial, args.output, start_time=args.start_time, storage=args.storage,
+                     overwrite=args.overwrite, progress=_progress_fn('broad'))
+    print(s.text())
+    return 0
+
+
+def cmd_synth(args):
+    """The built-in synthetic data set -> rosbag2 bag."""
+    from .io.importers import write_synth
+    from .io.synth import SynthConfig
+    scene = None
+    if args.scene:
+        scene = load_image_rgb(args.scene)
+    cfg = SynthConfig(duration=args.duration, imu_rate=args.imu_rate,
+                      camera_rate=args.camera_rate, seed=args.seed,
+                      image_size=(args.width, args.height), hfov_deg=args.hfov)
+    s = write_synth(args.output, cfg, scene, storage=args.storage, overwrite=args.overwrite,
+                    progress=_progress_fn('synth'))
+    print(s.text())
+    return 0
+
+
+def load_image_rgb(path):
+    """An image file as (H, W, 3) uint8 RGB; OrientrackError if unreadable."""
+    import cv2
+    if not os.path.isfile(path):
+        raise OrientrackError(f'no such image: {path!r}')
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise OrientrackError(f'cannot read image {path!r}')
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def cmd_convert_bag(args):
+    """Any bag (ROS 1 included) -> rosbag2 in mcap or sqlite3."""
+    from .io.bags import convert_bag
+    n = convert_bag(args.input, args.output, args.storage, args.overwrite)
+    print(f'wrote {args.output} ({args.storage}, {n} messages)')
+    return 0
+
+
+def _bag_output_args(p, what):
+    p.add_argument('-o', '--output', required=True, help='bag folder to create')
+    p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap',
+                   help='rosbag2 storage (default mcap, as Jazzy)')
+    p.add_argument('--overwrite', action='store_true', help='replace an existing output')
+
+
 def build_parser():
     """Build the argparse tree of ``orientrack``."""
     p = argparse.ArgumentParser(prog='orientrack', description=__doc__.splitlines()[0])
@@ -129,6 +197,46 @@ def build_parser():
     c.add_argument('-o', '--output', default='calibration.json', help='output JSON')
     c.add_argument('--loo', action='store_true', help='report leave-one-out errors')
     c.set_defaults(func=cmd_calibrate)
+    e = sub.add_parser('import-ese650', help='ESE 650 imuRawN.mat (+ viconRotN, camN) -> bag',
+                       description='Converts an ESE 650 recording into a rosbag2 bag with '
+                       '/imu/data_raw (SI units through the calibration), /camera/image_raw + '
+                       '/camera/camera_info when camN.mat exists, /ground_truth/orientation '
+                       'from Vicon (clock offset estimated, applied and reported).')
+    e.add_argument('imu', help='imuRawN.mat (viconRotN.mat and camN.mat found beside it)')
+    e.add_argument('--calibration', default=None,
+                   help="calibration JSON (orientrack calibrate), or 'datasheet'; default: "
+                   'the calibration fitted on the public sets that ships with the package')
+    e.add_argument('--hfov', type=float, default=60.0, help='camera horizontal FOV, deg')
+    _bag_output_args(e, 'ese650')
+    e.set_defaults(func=cmd_import_ese650)
+    b = sub.add_parser('import-broad', help='BROAD trial .mat -> bag',
+                       description='Converts a BROAD benchmark trial into a rosbag2 bag with '
+                       '/imu/data_raw, /imu/mag and /ground_truth/orientation.')
+    b.add_argument('trial', help='BROAD data_mat/NN_*.mat')
+    b.add_argument('--start-time', type=float, default=1000.0,
+                   help='stamp of the first sample, s (BROAD time starts at 0)')
+    _bag_output_args(b, 'broad')
+    b.set_defaults(func=cmd_import_broad)
+    y = sub.add_parser('synth', help='generate the built-in synthetic data set as a bag',
+                       description='A rotating camera with an IMU: stationary start, pan '
+                       'sweeps with tilt and roll, one full turn; IMU with noise, bias, bias '
+                       'random walk and scale error; camera frames rendered from a 360-degree '
+                       'scene (procedural, or --scene); camera_info; ground truth.')
+    y.add_argument('--duration', type=float, default=40.0, help='s (default 40)')
+    y.add_argument('--imu-rate', type=float, default=200.0, help='Hz (default 200)')
+    y.add_argument('--camera-rate', type=float, default=15.0, help='Hz (default 15)')
+    y.add_argument('--width', type=int, default=320)
+    y.add_argument('--height', type=int, default=240)
+    y.add_argument('--hfov', type=float, default=60.0, help='deg (default 60)')
+    y.add_argument('--scene', help='equirectangular image to render from (default: '
+                   'procedural)')
+    y.add_argument('--seed', type=int, default=0)
+    _bag_output_args(y, 'synth')
+    y.set_defaults(func=cmd_synth)
+    v = sub.add_parser('convert-bag', help='any bag (ROS 1 too) -> rosbag2 mcap or sqlite3')
+    v.add_argument('input')
+    _bag_output_args(v, 'convert')
+    v.set_defaults(func=cmd_convert_bag)
     return p
 
 

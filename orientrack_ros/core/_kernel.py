@@ -19,7 +19,7 @@ import math
 import numpy as np
 
 try:  # numba is optional: the same code runs as Python without it
-    from numba import njit
+    from numba import njit, prange
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     HAVE_NUMBA = False
@@ -29,6 +29,8 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
         if args and callable(args[0]):
             return args[0]
         return lambda f: f
+
+    prange = range
 
 # parameter vector indices
 P_GYRO_NOISE = 0      # rad/sqrt(s): angle random walk of the process model

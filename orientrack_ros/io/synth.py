@@ -100,3 +100,9 @@ def imu_samples(cfg, t0=0.0):
         0.0, cfg.gyro_noise, (n, 3))
     accel = specific + rng.normal(0.0, cfg.accel_noise, (n, 3))
     return {'t': t + t0, 'gyro': gyro, 'accel': accel, 'q': q, 'bias': bias}
+
+
+def camera_times(cfg):
+    """Camera frame stamps (relative to the start), offset from the IMU samples."""
+    n = int(np.floor(cfg.duration * cfg.camera_rate))
+    return np.arange(n) / cfg.camera_rate + 0.37 / cfg.imu_rate

@@ -75,6 +75,10 @@ def run_node(node_cls, args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as e:
+        # a start-up error: one clear line, no traceback
+        if isinstance(e.code, str):
+            name = getattr(node_cls, 'NODE_NAME', node_cls.__name__)
+            print(f'[ERROR] [{name}]: {e.code}', file=sys.stderr, flush=True)
         code = e.code if isinstance(e.code, int) else 1
     finally:
         if node is not None:

@@ -93,3 +93,69 @@ def diagnostic_status(name, hardware_id, level, message, values):
     st.message = message
     st.values = [KeyValue(key=str(k), value=str(v)) for k, v in values.items()]
     return st
+
+
+#: channels of the image encodings the mosaic accepts
+ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1, 'rgba8': 4, 'bgra8': 4}
+
+
+class BadImage(ValueError):
+    """An Image message that cannot be used; ``reason`` is the drop counter key."""
+
+    def __init__(self, reason, detail):
+        super().__init__(detail)
+        self.reason = reason
+
+
+def image_to_rgb(msg):
+    """(h, w, 3) uint8 RGB array of a sensor_msgs/Image, honouring ``step``.
+
+    :raises BadImage: unknown encoding, zero size, step too small, data shorter or
+        longer than ``step * height``.
+    """
+    ch = ENCODINGS.get(msg.encoding)
+    if ch is None:
+        raise BadImage('unknown_encoding', f'encoding {msg.encoding!r} is not one of '
+                       f'{sorted(ENCODINGS)}')
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h == 0 or w == 0:
+        raise BadImage('zero_size', f'image is {w}x{h}')
+    if step < w * ch:
+        raise BadImage('bad_step', f'step {step} < width {w} x {ch} bytes')
+    data = np.frombuffer(msg.data, dtype=np.uint8) if not isinstance(msg.data, np.ndarray) \
+        else msg.data.view(np.uint8)
+    if data.size != step * h:
+        raise BadImage('bad_data_size', f'data has {data.size} bytes, header says '
+                       f'{step} x {h} = {step * h}')
+    img = data.reshape(h, step)[:, :w * ch].reshape(h, w, ch)
+    if msg.encoding == 'rgb8':
+        return np.ascontiguousarray(img)
+    if msg.encoding == 'bgr8':
+        return np.ascontiguousarray(img[:, :, ::-1])
+    if msg.encoding == 'mono8':
+        return np.ascontiguousarray(np.repeat(img, 3, axis=2))
+    if msg.encoding == 'rgba8':
+        return np.ascontiguousarray(img[:, :, :3])
+    return np.ascontiguousarray(img[:, :, 2::-1])   # bgra8
+
+
+def make_image(stamp, frame_id, img):
+    """sensor_msgs/Image from (h, w, 3) uint8 RGB (rgb8) or (h, w) uint8 (mono8)."""
+    from sensor_msgs.msg import Image
+    out = Image()
+    out.header.stamp = stamp
+    out.header.frame_id = frame_id
+    out.height, out.width = int(img.shape[0]), int(img.shape[1])
+    out.encoding = 'rgb8' if img.ndim == 3 else 'mono8'
+    out.is_bigendian = 0
+    out.step = out.width * (3 if img.ndim == 3 else 1)
+    out.data = np.ascontiguousarray(img).tobytes()
+    return out
+
+
+def camera_info_intrinsics(msg):
+    """(width, height, fx, fy, cx, cy) of a sensor_msgs/CameraInfo, or None if K is unset."""
+    k = list(msg.k)
+    if len(k) != 9 or k[0] <= 0 or k[4] <= 0:
+        return None
+    return int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5])

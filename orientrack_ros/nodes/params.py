@@ -23,5 +23,16 @@ def result(ok, reason=''):
 
 def log_effective(node, names):
     """Log every parameter's effective value once at start-up."""
-    vals = ', '.join(f'{n}={node.get_parameter(n).value!r}' for n in names)
+    def value(n):
+        p = node.get_parameter_or(n, None)
+        return p.value if p is not None and p.value is not None else []
+    vals = ', '.join(f'{n}={value(n)!r}' for n in names)
     node.get_logger().info(f'parameters: {vals}')
+
+
+def declare_string_list(node, name, description, read_only=True):
+    """Declare a string-array parameter whose default is the empty list."""
+    from rclpy.parameter import Parameter
+    d = ParameterDescriptor(description=description + ' (default: [])', read_only=read_only)
+    value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, d).value
+    return list(value) if value else []

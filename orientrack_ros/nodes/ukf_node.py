@@ -62,8 +62,10 @@ class UkfNode(Node):
     Service ``~/reset`` (std_srvs/Trigger); ``/diagnostics`` at ``diagnostics_period``.
     """
 
+    NODE_NAME = 'ukf_node'
+
     def __init__(self, **kwargs):
-        super().__init__('ukf_node', **kwargs)
+        super().__init__(self.NODE_NAME, **kwargs)
         defaults = UKFParams()
         for name, (desc, lo, hi) in UKF_PARAMS.items():
             declare(self, name, getattr(defaults, name), desc, lo, hi)

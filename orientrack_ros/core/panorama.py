@@ -1,0 +1,384 @@
+"""Panorama geometry and the mosaic canvas (numpy; numba for the per-frame kernel).
+
+Conventions (fixed: checks compare against them)
+-------------------------------------------------
+* World frame ENU, z up. A world ray ``d`` has ``azimuth = atan2(d_y, d_x)`` and
+  ``elevation = asin(d_z)``.
+* Equirectangular canvas W x H: ``u = (0.5 - azimuth / 2 pi) W``,
+  ``v = (0.5 - elevation / pi) H``; pixel ``(row r, column c)`` covers
+  ``[c, c + 1) x [r, r + 1)`` so its centre is ``u = c + 0.5``, ``v = r + 0.5``.
+  Azimuth 0 (east, world +x) is the centre column; north (+y) is left of it.
+* Cylindrical canvas (option): the same ``u``; ``v = H/2 - (W / 2 pi) tan(elevation)``.
+* Camera: pinhole with OpenCV/ROS intrinsics (pixel centres at integer coordinates),
+  optical frame z forward, x right, y down. By default it looks along body +x:
+  ``R_body_optical = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]`` (REP-103).
+* Orientations are body-to-world quaternions (x, y, z, w).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import quaternion as quat
+from ._kernel import njit, prange
+from .errors import OrientrackError
+
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+PROJECTIONS = ('equirectangular', 'cylindrical')
+BLENDS = ('overwrite', 'feather', 'two_band')
+
+
+@dataclass
+class Camera:
+    """Pinhole intrinsics; ``from_hfov`` builds one from a field of view."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_hfov(cls, width, height, hfov_deg):
+        """Square pixels, principal point at the image centre."""
+        if not 1.0 <= hfov_deg < 179.0:
+            raise OrientrackError(f'hfov_deg must be in [1, 179), got {hfov_deg!r}')
+        f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls(int(width), int(height), f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+    def check(self):
+        """Raise :class:`OrientrackError` for impossible intrinsics."""
+        if self.width < 2 or self.height < 2:
+            raise OrientrackError(f'camera size must be at least 2x2, got '
+                                  f'{self.width}x{self.height}')
+        if not (self.fx > 0 and self.fy > 0 and math.isfinite(self.fx + self.fy + self.cx
+                                                                + self.cy)):
+            raise OrientrackError(f'focal lengths must be positive and finite, got '
+                                  f'fx={self.fx!r}, fy={self.fy!r}')
+        return self
+
+
+def canvas_angles(width, height, projection='equirectangular'):
+    """Azimuth per column (W,) and elevation per row (H,) of the pixel centres, rad."""
+    if projection not in PROJECTIONS:
+        raise OrientrackError(f'projection must be one of {PROJECTIONS!r}, got {projection!r}')
+    u = np.arange(width) + 0.5
+    v = np.arange(height) + 0.5
+    az = (0.5 - u / width) * 2.0 * np.pi
+    if projection == 'equirectangular':
+        el = (0.5 - v / height) * np.pi
+    else:
+        el = np.arctan((height / 2.0 - v) * 2.0 * np.pi / width)
+    return az, el
+
+
+def world_to_canvas(d, width, height, projection='equirectangular'):
+    """Continuous canvas coordinates (u, v) of world rays d (..., 3)."""
+    d = np.asarray(d, dtype=float)
+    n = np.linalg.norm(d, axis=-1)
+    az = np.arctan2(d[..., 1], d[..., 0])
+    el = np.arcsin(np.clip(d[..., 2] / n, -1.0, 1.0))
+    u = (0.5 - az / (2.0 * np.pi)) * width
+    if projection == 'equirectangular':
+        v = (0.5 - el / np.pi) * height
+    else:
+        v = height / 2.0 - width / (2.0 * np.pi) * np.tan(el)
+    return u, v
+
+
+def camera_matrix(q, extrinsic=None):
+    """3x3 matrix M that maps a world ray to the optical frame: ``r_opt = M d``."""
+    r_wb = quat.to_matrix(quat.as_quat(q))
+    r_bo = R_BODY_OPTICAL if extrinsic is None else np.asarray(extrinsic, dtype=float)
+    return (r_wb @ r_bo).T
+
+
+def render_view(scene, q, cam, extrinsic=None, supersample=2):
+    """The image a camera with orientation q sees of an equirectangular scene.
+
+    :param scene: (H, W, 3) uint8 equirectangular image (the conventions above).
+    :param supersample: rays per pixel side, averaged (anti-aliasing).
+    :returns: (cam.height, cam.width, 3) uint8.
+    """
+    return ViewRenderer(scene, cam, extrinsic, supersample).render(q)
+
+
+class ViewRenderer:
+    """Renders pinhole views of one equirectangular scene; the ray grid is kept."""
+
+    def __init__(self, scene, cam, extrinsic=None, supersample=1):
+        self.scene = np.ascontiguousarray(scene)
+        self.cam = cam
+        self.extrinsic = extrinsic
+        s = max(1, int(supersample))
+        offs = (np.arange(s) + 0.5) / s - 0.5 if s > 1 else np.zeros(1)
+        jj, ii = np.meshgrid(np.arange(cam.width, dtype=np.float32),
+                             np.arange(cam.height, dtype=np.float32))
+        self.rays = []
+        for oy in offs:
+            for ox in offs:
+                x = (jj + ox - cam.cx) / cam.fx
+                y = (ii + oy - cam.cy) / cam.fy
+                r = np.stack([x, y, np.ones_like(x)], axis=-1)
+                self.rays.append(r / np.linalg.norm(r, axis=-1, keepdims=True))
+
+    def render(self, q):
+        """(h, w, 3) uint8 view at orientation q."""
+        import cv2
+        sh, sw = self.scene.shape[:2]
+        m = camera_matrix(q, self.extrinsic).astype(np.float32)   # world -> optical
+        acc = None
+        for r in self.rays:
+            d = r @ m     # optical -> world (row vectors)
+            az = np.arctan2(d[..., 1], d[..., 0])
+            el = np.arcsin(np.clip(d[..., 2], -1.0, 1.0))
+            mx = np.mod((0.5 - az / (2 * np.pi)) * sw, sw) - 0.5
+            my = np.clip((0.5 - el / np.pi) * sh - 0.5, 0, sh - 1)
+            img = cv2.remap(self.scene, mx.astype(np.float32), my.astype(np.float32),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            acc = img.astype(np.float32) if acc is None else acc + img
+        if len(self.rays) == 1:
+            return img
+        return np.clip(np.round(acc / len(self.rays)), 0, 255).astype(np.uint8)
+
+
+def procedural_scene(width=2048, height=1024, seed=0):
+    """A 360-degree test scene the package makes itself: sky, hills, textured ground,
+    coloured landmarks. Rich in detail at every azimuth, so stitching errors show."""
+    rng = np.random.default_rng(seed)
+    az, el = canvas_angles(width, height)
+    A, E = np.meshgrid(az, el)
+    img = np.zeros((height, width, 3))
+    # sky gradient with soft clouds
+    sky = np.stack([0.35 + 0.25 * np.sin(E), 0.55 + 0.2 * np.sin(E), 0.95 + 0 * E], axis=-1)
+    cloud = np.zeros_like(A)
+    for k in range(1, 6):
+        ph = rng.uniform(0, 2 * np.pi, 2)
+        cloud += np.sin(k * 3 * A + ph[0]) * np.sin(k * 5 * E + ph[1]) / k
+    sky = sky + 0.15 * np.clip(cloud, 0, None)[..., None]
+    # horizon hills: a periodic function of azimuth
+    hill = np.zeros(width)
+    for k in range(1, 12):
+        hill += rng.uniform(0.02, 0.12) / k ** 0.6 * np.sin(k * az + rng.uniform(0, 2 * np.pi))
+    hill = 0.05 + hill
+    ground = E < hill[None, :]
+    # checker ground in perspective, tinted by azimuth
+    checker = ((np.floor(A * 24 / np.pi) + np.floor(np.tan(np.clip(-E, 0.02, 1.5)) ** -1 * 2))
+               % 2)
+    g = np.stack([0.25 + 0.25 * checker, 0.4 + 0.2 * checker + 0.1 * np.cos(A),
+                  0.15 + 0.1 * np.sin(A)], axis=-1)
+    img = np.where(ground[..., None], g, sky)
+    # hill silhouettes in a darker green band
+    band = ground & (E > hill[None, :] - 0.12)
+    img[band] = img[band] * 0.6 + np.array([0.05, 0.25, 0.05])
+    # landmarks: coloured discs and bars spread over the sphere (each in its row band)
+    for _ in range(90):
+        a0, e0 = rng.uniform(-np.pi, np.pi), rng.uniform(-1.1, 1.1)
+        r = rng.uniform(0.03, 0.12)
+        col = rng.uniform(0, 1, 3)
+        bar = rng.uniform() >= 0.5
+        rows = np.nonzero(np.abs(el - e0) < 1.2 * r)[0]
+        sub = img[rows[0]:rows[-1] + 1]
+        a_s, e_s = A[rows[0]:rows[-1] + 1], E[rows[0]:rows[-1] + 1]
+        da = np.angle(np.exp(1j * (a_s - a0))) * np.cos(e_s)
+        dist = np.hypot(da, e_s - e0)
+        mask = ((np.abs(da) < r) & (np.abs(e_s - e0) < r / 3)) if bar else dist < r
+        sub[mask] = 0.3 * sub[mask] + 0.7 * col
+        sub[(dist > r) & (dist < r * 1.15)] = 0.1
+    # fine texture so that misregistration of a pixel or two is visible
+    img += rng.normal(0, 0.02, img.shape)
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+# per-frame kernel --------------------------------------------------------------------
+@njit(cache=True, nogil=True, parallel=True)
+def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
+           acc, wsum, wta, best, wgt_edge):
+    """Inverse-map one frame into the canvas over rows x cols (the footprint).
+
+    For each canvas pixel: world ray -> optical ray -> pixel; bilinear sample; weight =
+    distance to the nearest frame border in pixels / wgt_edge (clipped to 1). Modes:
+    0 overwrite, 1 feather (weighted sums), 2 two-band (feather sums + keep the sample of
+    the frame where the pixel is most central). Returns pixels painted.
+    """
+    h, w = frame.shape[0], frame.shape[1]
+    n = 0
+    for ir in prange(rows.shape[0]):
+        r = rows[ir]
+        se, ce = sin_el[r], cos_el[r]
+        for ic in range(cols.shape[0]):
+            c = cols[ic]
+            dx, dy, dz = ce * cos_az[c], ce * sin_az[c], se
+            z = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
+            if z <= 1e-9:
+                continue
+            x = (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz) / z
+            y = (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz) / z
+            px = fx * x + cx
+            py = fy * y + cy
+            if px < 0.0 or py < 0.0 or px > w - 1.0 or py > h - 1.0:
+                continue
+            x0 = min(int(px), w - 2)
+            y0 = min(int(py), h - 2)
+            ax = px - x0
+            ay = py - y0
+            wt = min(px, w - 1.0 - px, py, h - 1.0 - py) + 0.5
+            wt = min(wt / wgt_edge, 1.0)
+            n += 1
+            for k in range(3):
+                v = ((1 - ay) * ((1 - ax) * frame[y0, x0, k] + ax * frame[y0, x0 + 1, k])
+                     + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
+                if mode == 0:
+                    acc[r, c, k] = v
+                else:
+                    acc[r, c, k] += wt * v
+                if mode == 2 and wt > best[r, c]:
+                    wta[r, c, k] = min(255.0, v + 0.5)
+            if mode == 0:
+                wsum[r, c] = 1.0
+            else:
+                wsum[r, c] += wt
+            if mode == 2 and wt > best[r, c]:
+                best[r, c] = wt
+    return n
+
+
+class Mosaic:
+    """An incremental panorama: :meth:`add` frames with their orientation, :meth:`render`.
+
+    :param width, height: canvas size (default 2048 x 1024).
+    :param projection: 'equirectangular' or 'cylindrical'.
+    :param blend: 'overwrite', 'feather' (distance-to-border weighted average) or
+        'two_band' (low frequencies feathered, high frequencies from the frame where each
+        pixel is most central: hides seams without ghosting).
+    :param extrinsic: R_body_optical (3x3); default: camera looks along body +x.
+    :param smooth_sigma: Gaussian smoothing of the rendered panorama, px (0: none).
+    """
+
+    def __init__(self, width=2048, height=1024, projection='equirectangular',
+                 blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=6.0,
+                 feather_edge=0.25):
+        if blend not in BLENDS:
+            raise OrientrackError(f'blend must be one of {BLENDS!r}, got {blend!r}')
+        if not (16 <= width <= 32768 and 8 <= height <= 16384):
+            raise OrientrackError(f'canvas size {width}x{height} out of range')
+        self.width, self.height = int(width), int(height)
+        self.projection = projection
+        self.blend = blend
+        self.mode = BLENDS.index(blend)
+        self.extrinsic = R_BODY_OPTICAL if extrinsic is None else np.asarray(extrinsic, float)
+        if self.extrinsic.shape != (3, 3) or not np.allclose(
+                self.extrinsic @ self.extrinsic.T, np.eye(3), atol=1e-6):
+            raise OrientrackError('extrinsic must be a 3x3 rotation matrix')
+        self.smooth_sigma = float(smooth_sigma)
+        self.band_sigma = float(band_sigma)
+        self.feather_edge = float(feather_edge)
+        az, el = canvas_angles(self.width, self.height, projection)
+        self._sin_az, self._cos_az = np.sin(az), np.cos(az)
+        self._sin_el, self._cos_el = np.sin(el), np.cos(el)
+        self.reset()
+
+    def reset(self):
+        """Clear the canvas."""
+        h, w = self.height, self.width
+        self.acc = np.zeros((h, w, 3), np.float32)
+        self.wsum = np.zeros((h, w), np.float32)
+        if self.mode == 2:
+            self.wta = np.zeros((h, w, 3), np.float32)
+            self.best = np.zeros((h, w), np.float32)
+        else:   # unused by the kernel in the other modes
+            self.wta = np.zeros((1, 1, 3), np.float32)
+            self.best = np.zeros((1, 1), np.float32)
+        self.frames = 0
+
+    def footprint(self, q, cam):
+        """Canvas rows and columns (index arrays) that a frame can paint."""
+        m = camera_matrix(q, self.extrinsic)
+        k = 24
+        w, h = cam.width - 1.0, cam.height - 1.0
+        t = np.linspace(0.0, 1.0, k)
+        px = np.concatenate([t * w, np.full(k, w), t[::-1] * w, np.zeros(k)])
+        py = np.concatenate([np.zeros(k), t * h, np.full(k, h), t[::-1] * h])
+        rays = np.stack([(px - cam.cx) / cam.fx, (py - cam.cy) / cam.fy, np.ones_like(px)], -1)
+        d = rays @ m     # optical -> world: M^T r, row-vector form
+        u, v = world_to_canvas(d, self.width, self.height, self.projection)
+        centre = np.array([(w / 2 - cam.cx) / cam.fx, (h / 2 - cam.cy) / cam.fy, 1.0]) @ m
+        uc, _ = world_to_canvas(centre, self.width, self.height, self.projection)
+        # does the frame see a pole? then it spans every column up to the canvas edge
+        poles = []
+        for zsign in (1.0, -1.0):
+            p_opt = m @ np.array([0.0, 0.0, zsign])
+            if p_opt[2] > 1e-9:
+                ppx = cam.fx * p_opt[0] / p_opt[2] + cam.cx
+                ppy = cam.fy * p_opt[1] / p_opt[2] + cam.cy
+                if 0 <= ppx <= w and 0 <= ppy <= h:
+                    poles.append(zsign)
+        margin = 2
+        v = v[np.isfinite(v)]
+        r0 = int(max(0, math.floor(v.min()) - margin)) if v.size else 0
+        r1 = int(min(self.height, math.ceil(v.max()) + margin)) if v.size else self.height
+        if 1.0 in poles:
+            r0 = 0
+        if -1.0 in poles:
+            r1 = self.height
+        rows = np.arange(r0, r1, dtype=np.int64)
+        if poles:
+            cols = np.arange(self.width, dtype=np.int64)
+        else:
+            du = (u - uc + self.width / 2) % self.width - self.width / 2   # unwrap about uc
+            c0 = math.floor(uc + du.min()) - margin
+            c1 = math.ceil(uc + du.max()) + margin
+            if c1 - c0 >= self.width:
+                cols = np.arange(self.width, dtype=np.int64)
+            else:
+                cols = np.arange(c0, c1, dtype=np.int64) % self.width
+        return rows, cols
+
+    def add(self, frame, q, cam):
+        """Paint one (h, w, 3) uint8 RGB frame taken with orientation q; return pixels."""
+        frame = np.ascontiguousarray(frame)
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise OrientrackError(f'frame must be (h, w, 3) uint8, got {frame.shape} '
+                                  f'{frame.dtype}')
+        if frame.shape[:2] != (cam.height, cam.width):
+            raise OrientrackError(f'frame is {frame.shape[1]}x{frame.shape[0]} but the camera '
+                                  f'is {cam.width}x{cam.height}')
+        rows, cols = self.footprint(q, cam)
+        m = camera_matrix(q, self.extrinsic)
+        edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
+        n = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                   rows, cols, self._sin_el, self._cos_el, self._sin_az, self._cos_az,
+                   self.mode, self.acc, self.wsum, self.wta, self.best, edge)
+        self.frames += 1
+        return n
+
+    def coverage(self):
+        """(H, W) bool: painted pixels."""
+        return self.wsum > 0
+
+    def render(self):
+        """The panorama (H, W, 3) uint8 (black where unpainted) and its coverage mask."""
+        import cv2
+        cov = self.coverage()
+        if self.mode == 0:
+            img = self.acc.copy()
+        else:
+            img = self.acc / np.maximum(self.wsum, 1e-12)[..., None]
+        if self.mode == 2:
+            # two bands: the feathered low-pass plus the high-pass of the sharp mosaic;
+            # low-passes normalised by the coverage so unpainted pixels do not leak in
+            s = self.band_sigma
+            cf = cov.astype(np.float32)
+            norm = np.maximum(cv2.GaussianBlur(cf, (0, 0), s), 1e-6)[..., None]
+            low_f = cv2.GaussianBlur(img * cf[..., None], (0, 0), s) / norm
+            low_s = cv2.GaussianBlur(self.wta * cf[..., None], (0, 0), s) / norm
+            img = low_f + (self.wta - low_s)
+        if self.smooth_sigma > 0:
+            cf = cov.astype(np.float32)
+            norm = np.maximum(cv2.GaussianBlur(cf, (0, 0), self.smooth_sigma), 1e-6)[..., None]
+            img = cv2.GaussianBlur(img * cf[..., None], (0, 0), self.smooth_sigma) / norm
+        img[~cov] = 0
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8), cov

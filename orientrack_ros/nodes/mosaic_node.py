@@ -1,0 +1,431 @@
+"""mosaic_node: orientation stream + camera frames -> a published panorama."""
+
+import collections
+import os
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import QuaternionStamped
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, Imu
+from std_srvs.srv import Trigger
+
+from ..core.errors import OrientrackError
+from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
+from ..core.sync import OrientationBuffer
+from . import conversions as conv
+from . import qos
+from .common import DropCounter, LatencyStats, run_node
+from .params import declare, log_effective, result
+
+
+def save_panorama(path, rgb, coverage):
+    """Write PNG (RGBA, alpha 0 where unpainted) or JPEG (RGB); raise OrientrackError."""
+    import cv2
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in ('.png', '.jpg', '.jpeg'):
+        raise OrientrackError(f'save_path must end in .png, .jpg or .jpeg, got {path!r}')
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    if ext == '.png':
+        img = np.dstack([rgb[:, :, ::-1], np.where(coverage, 255, 0).astype(np.uint8)])
+    else:
+        img = rgb[:, :, ::-1]
+    tmp = path + '.partial' + ext
+    if not cv2.imwrite(tmp, img):
+        raise OrientrackError(f'cannot write {path!r}')
+    os.replace(tmp, path)
+
+
+class MosaicNode(Node):
+    """Panorama from ``camera/image_raw`` placed with ``orientation`` (slerped at each stamp).
+
+    Publishes ``panorama`` (rgb8) and ``panorama/coverage`` (mono8, 255 = painted),
+    reliable + transient-local depth 1, at ``publish_rate``. Services ``~/save``
+    (std_srvs/Trigger, writes ``save_path``) and ``~/reset``; ``/diagnostics``.
+    """
+
+    NODE_NAME = 'mosaic_node'
+
+    def __init__(self, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        p = {}
+        p['width'] = declare(self, 'width', 2048, 'canvas width, px', 16, 32768, True)
+        p['height'] = declare(self, 'height', 1024, 'canvas height, px', 8, 16384, True)
+        p['projection'] = declare(self, 'projection', 'equirectangular',
+                                  f'canvas projection: {", ".join(PROJECTIONS)}', read_only=True)
+        self.blend = declare(self, 'blend', 'feather', f'blending: {", ".join(BLENDS)}')
+        self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
+                              'px (0: none)', 0.0, 50.0)
+        self.source = declare(self, 'orientation_source', 'orientation',
+                              "'orientation' (QuaternionStamped on orientation) or 'imu' "
+                              '(sensor_msgs/Imu on imu/data)', read_only=True)
+        self.hfov = declare(self, 'hfov_deg', 60.0, 'horizontal field of view when neither '
+                            'camera_info nor fx/fy is available, deg', 1.0, 179.0)
+        self.fxyc = [declare(self, n, 0.0, f'intrinsic {n}, px (0: from camera_info or '
+                             f'hfov_deg)', 0.0, 1e6) for n in ('fx', 'fy', 'cx', 'cy')]
+        self.use_info = declare(self, 'use_camera_info', True,
+                                'take intrinsics from camera/camera_info when it arrives')
+        ext = declare(self, 'extrinsic', [float(v) for v in R_BODY_OPTICAL.ravel()],
+                      'R_body_optical, row-major 3x3 (default: camera looks along body +x)',
+                      read_only=True)
+        self.time_offset = declare(self, 'time_offset', 0.0, 'added to image stamps before '
+                                   'looking up the orientation, s', -10.0, 10.0)
+        self.max_wait = declare(self, 'max_wait', 0.5, 'longest a frame waits for its '
+                                'orientation, s (wall time)', 0.0, 60.0)
+        self.max_pending = declare(self, 'max_pending', 10, 'frames waiting at most; more '
+                                   'are dropped (oldest first)', 1, 1000)
+        span = declare(self, 'buffer_length', 10.0, 'orientation history kept, s', 0.1, 3600.0,
+                       read_only=True)
+        gap = declare(self, 'max_interp_gap', 0.1, 'orientations further apart than this (s) '
+                      'are not interpolated between', 1e-4, 10.0, read_only=True)
+        self.jump_back = declare(self, 'time_jump_threshold', 0.5, 'a backward stamp step '
+                                 'longer than this (s) is a time jump: reset', 1e-6, 1e9)
+        self.reset_on_jump = declare(self, 'reset_canvas_on_time_jump', True,
+                                     'clear the canvas too when time jumps back (bag loop)')
+        rate = declare(self, 'publish_rate', 1.0, 'panorama publication rate, Hz', 0.01, 100.0,
+                       read_only=True)
+        self.save_path = declare(self, 'save_path', '', 'file for ~/save and save_on_shutdown '
+                                 '(.png with alpha = coverage, or .jpg); empty: panorama.png')
+        self.save_on_shutdown = declare(self, 'save_on_shutdown', False,
+                                        'save the panorama when the node stops')
+        img_rel = declare(self, 'image_reliability', 'best_effort', 'QoS reliability of '
+                          'camera/image_raw: best_effort (sensor data) or reliable',
+                          read_only=True)
+        img_depth = declare(self, 'image_depth', 5, 'QoS depth of camera/image_raw', 1, 1000,
+                            read_only=True)
+        diag_period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics, s',
+                              0.05, 3600.0, read_only=True)
+        if img_rel not in ('best_effort', 'reliable'):
+            raise SystemExit(f"image_reliability must be 'best_effort' or 'reliable', got "
+                             f'{img_rel!r}')
+        if self.source not in ('orientation', 'imu'):
+            raise SystemExit(f"orientation_source must be 'orientation' or 'imu', got "
+                             f'{self.source!r}')
+        try:
+            extrinsic = np.asarray(ext, dtype=float).reshape(3, 3)
+            self.mosaic = Mosaic(p['width'], p['height'], p['projection'], self.blend,
+                                 extrinsic, self.smooth)
+        except (OrientrackError, ValueError) as e:
+            raise SystemExit(f'bad mosaic parameters: {e}') from None
+        self.buffer = OrientationBuffer(span, max_gap=gap)
+        self.pending = collections.deque()
+        self.drops = DropCounter(self.get_logger())
+        self.paint_time = LatencyStats(5000)
+        self.frames_in = 0
+        self.frames_painted = 0
+        self.orient_in = 0
+        self.resets = 0
+        self.missing_frames = 0
+        self.world_frame = 'odom'
+        self._cam_info = None
+        self._cam = None
+        self._last_img_stamp = None
+        self._img_period = None
+        self._last_size = None
+        self._dirty = False
+        self._last_stamp_msg = None
+        self._last_orient_wall = None
+        self._rate_imgs = collections.deque(maxlen=200)
+        self.mosaic.add(np.zeros((8, 8, 3), np.uint8), [0, 0, 0, 1],
+                        Camera.from_hfov(8, 8, 60.0))    # compile the kernel now
+        self.mosaic.reset()
+        self.add_on_set_parameters_callback(self._validate)
+        self.add_post_set_parameters_callback(self._apply)
+        latched = qos.LATCHED
+        self.pub = self.create_publisher(Image, 'panorama', latched)
+        self.pub_cov = self.create_publisher(Image, 'panorama/coverage', latched)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
+        in_orient = qos.sensor_input('reliable', 200)
+        if self.source == 'imu':
+            self.sub_q = self.create_subscription(Imu, 'imu/data', self._on_orientation,
+                                                  in_orient)
+        else:
+            self.sub_q = self.create_subscription(QuaternionStamped, 'orientation',
+                                                  self._on_orientation, in_orient)
+        img_qos = qos.sensor_input(img_rel, img_depth)
+        self.sub_img = self.create_subscription(Image, 'camera/image_raw', self._on_image,
+                                                img_qos)
+        self.sub_info = self.create_subscription(CameraInfo, 'camera/camera_info',
+                                                 self._on_info, qos.sensor_input('reliable', 5))
+        self.create_service(Trigger, '~/save', self._srv_save)
+        self.create_service(Trigger, '~/reset', self._srv_reset)
+        self.create_timer(1.0 / rate, self._publish)
+        self.create_timer(diag_period, self._publish_diagnostics)
+        self.create_timer(0.05, self._expire_pending)
+        log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
+                             'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
+                             'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
+                             'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
+                             'save_on_shutdown', 'image_reliability', 'image_depth'])
+        self.get_logger().info(
+            f'subscribed {self.sub_img.topic_name} ({qos.describe(img_qos)}), '
+            f'{self.sub_q.topic_name}, {self.sub_info.topic_name}; publishing '
+            f'{self.pub.topic_name} ({qos.describe(latched)})')
+
+    # parameters -----------------------------------------------------------------
+    def _validate(self, params):
+        for p in params:
+            if p.name == 'blend' and p.value not in BLENDS:
+                return result(False, f'blend must be one of {BLENDS}')
+        return result(True)
+
+    def _apply(self, params):
+        for p in params:
+            if p.name == 'blend' and p.value != self.blend:
+                self.blend = p.value
+                m = self.mosaic
+                self.mosaic = Mosaic(m.width, m.height, m.projection, p.value, m.extrinsic,
+                                     self.smooth)
+                self.get_logger().info(f'blend set to {p.value}: canvas cleared')
+            elif p.name == 'smooth_sigma':
+                self.smooth = self.mosaic.smooth_sigma = p.value
+            elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
+                            'time_jump_threshold', 'reset_canvas_on_time_jump', 'save_path',
+                            'save_on_shutdown', 'max_pending'):
+                attr = {'time_offset': 'time_offset', 'max_wait': 'max_wait',
+                        'hfov_deg': 'hfov', 'use_camera_info': 'use_info',
+                        'time_jump_threshold': 'jump_back',
+                        'reset_canvas_on_time_jump': 'reset_on_jump',
+                        'save_path': 'save_path', 'save_on_shutdown': 'save_on_shutdown',
+                        'max_pending': 'max_pending'}[p.name]
+                setattr(self, attr, p.value)
+                self._cam = None
+            elif p.name in ('fx', 'fy', 'cx', 'cy'):
+                self.fxyc[('fx', 'fy', 'cx', 'cy').index(p.name)] = p.value
+                self._cam = None
+
+    # inputs ---------------------------------------------------------------------
+    def _reset(self, why, canvas=True):
+        self.buffer.clear()
+        for _ in range(len(self.pending)):
+            self.drops.drop('reset', 'frame pending at a reset')
+        self.pending.clear()
+        self._last_img_stamp = None
+        if canvas:
+            self.mosaic.reset()
+            self._dirty = True
+        self.resets += 1
+        self.get_logger().warning(f'mosaic reset ({why}){"" if canvas else "; canvas kept"}')
+
+    def _on_orientation(self, msg):
+        self.orient_in += 1
+        q = conv.quaternion_of(msg)
+        t = conv.stamp_to_sec(msg.header.stamp)
+        n = float(np.linalg.norm(q))
+        if not np.all(np.isfinite(q)) or abs(n - 1.0) > 0.01:
+            self.drops.drop('bad_orientation', f'|q| = {n:.4g}')
+            return
+        if t == 0.0:
+            self.drops.drop('zero_stamp_orientation', 'orientation stamp is 0')
+            return
+        newest = self.buffer.newest
+        if newest is not None and t <= newest:
+            if newest - t > self.jump_back:
+                self._reset(f'orientation time jumped back by {newest - t:.3f} s',
+                            canvas=self.reset_on_jump)
+            else:
+                self.drops.drop('orientation_not_newer', f'stamp {t:.6f} <= {newest:.6f}')
+                return
+        if newest is not None and t - newest > 1.0:
+            self.get_logger().info(f'orientation stream resumed after {t - newest:.2f} s')
+        self.world_frame = msg.header.frame_id or self.world_frame
+        self._last_orient_wall = time.monotonic()
+        self.buffer.add(t, q / n)
+        if self.pending:
+            self._process_pending()
+
+    def _on_info(self, msg):
+        k = conv.camera_info_intrinsics(msg)
+        if k is None:
+            self.drops.drop('bad_camera_info', 'K is not set')
+            return
+        if k != self._cam_info:
+            self._cam_info = k
+            self._cam = None
+
+    def _camera_for(self, w, h):
+        """Intrinsics for a w x h frame: fx/fy parameters, camera_info, or hfov_deg."""
+        if self._cam is not None and (self._cam.width, self._cam.height) == (w, h):
+            return self._cam
+        fx, fy, cx, cy = self.fxyc
+        if fx > 0 and fy > 0:
+            cam = Camera(w, h, fx, fy, cx or (w - 1) / 2.0, cy or (h - 1) / 2.0)
+        elif self.use_info and self._cam_info is not None:
+            iw, ih, fx, fy, cx, cy = self._cam_info
+            if (iw, ih) != (w, h):
+                raise conv.BadImage('camera_info_mismatch', f'camera_info is {iw}x{ih}, '
+                                    f'image is {w}x{h}')
+            cam = Camera(w, h, fx, fy, cx, cy)
+        else:
+            cam = Camera.from_hfov(w, h, self.hfov)
+        self._cam = cam.check()
+        return cam
+
+    def _on_image(self, msg):
+        self.frames_in += 1
+        self._rate_imgs.append(time.monotonic())
+        try:
+            rgb = conv.image_to_rgb(msg)
+        except conv.BadImage as e:
+            self.drops.drop(e.reason, str(e))
+            return
+        t = conv.stamp_to_sec(msg.header.stamp)
+        if t == 0.0:
+            self.drops.drop('zero_stamp_image', 'image stamp is 0')
+            return
+        size = (rgb.shape[1], rgb.shape[0])
+        if self._last_size is not None and size != self._last_size:
+            self.get_logger().warning(f'image size changed from {self._last_size} to {size}')
+        self._last_size = size
+        last = self._last_img_stamp
+        if last is not None:
+            dt = t - last
+            if dt <= 0:
+                if -dt > self.jump_back:
+                    self._reset(f'image time jumped back by {-dt:.3f} s',
+                                canvas=self.reset_on_jump)
+                else:
+                    self.drops.drop('image_not_newer', f'stamp {t:.6f} <= {last:.6f}')
+                    return
+            else:
+                self._track_frame_gaps(dt)
+        self._last_img_stamp = t
+        self._last_stamp_msg = msg.header.stamp
+        if len(self.pending) >= self.max_pending:
+            self.pending.popleft()
+            self.drops.drop('queue_full', f'more than {self.max_pending} frames waiting for '
+                            f'orientation')
+        self.pending.append((t + self.time_offset, rgb, time.monotonic()))
+        self._process_pending()
+
+    def _track_frame_gaps(self, dt):
+        nom = self._img_period
+        if nom is not None and dt > 1.9 * nom:
+            self.missing_frames += int(round(dt / nom)) - 1
+        else:
+            self._img_period = dt if nom is None else nom + 0.05 * (dt - nom)
+
+    def _process_pending(self):
+        while self.pending:
+            t, rgb, _arrived = self.pending[0]
+            q, why = self.buffer.at(t)
+            if q is None and why in ('not_yet', 'empty'):
+                return    # wait (up to max_wait, see _expire_pending)
+            self.pending.popleft()
+            if q is None:
+                self.drops.drop(f'orientation_{why}', f'no orientation for the frame at '
+                                f'{t:.3f} s ({why})')
+                continue
+            self._paint(rgb, q)
+
+    def _expire_pending(self):
+        now = time.monotonic()
+        while self.pending and now - self.pending[0][2] > self.max_wait:
+            t = self.pending.popleft()[0]
+            why = 'no_orientation' if len(self.buffer) == 0 else 'orientation_late'
+            self.drops.drop(why, f'frame at {t:.3f} s waited {self.max_wait:g} s '
+                            f'(newest orientation {self.buffer.newest})')
+
+    def _paint(self, rgb, q):
+        try:
+            cam = self._camera_for(rgb.shape[1], rgb.shape[0])
+        except conv.BadImage as e:
+            self.drops.drop(e.reason, str(e))
+            return
+        except OrientrackError as e:
+            self.drops.drop('bad_intrinsics', str(e))
+            return
+        t0 = time.perf_counter()
+        self.mosaic.add(rgb, q, cam)
+        self.paint_time.add(time.perf_counter() - t0)
+        self.frames_painted += 1
+        self._dirty = True
+
+    # outputs --------------------------------------------------------------------
+    def _publish(self):
+        if not self._dirty:
+            return
+        self._dirty = False
+        img, cov = self.mosaic.render()
+        stamp = self._last_stamp_msg or self.get_clock().now().to_msg()
+        self.pub.publish(conv.make_image(stamp, self.world_frame, img))
+        self.pub_cov.publish(conv.make_image(stamp, self.world_frame,
+                                             np.where(cov, 255, 0).astype(np.uint8)))
+        self._last_render = (img, cov)
+
+    def save(self, path=None):
+        """Save the current panorama; return the path."""
+        path = path or self.save_path or 'panorama.png'
+        img, cov = self.mosaic.render()
+        save_panorama(path, img, cov)
+        return path
+
+    def _srv_save(self, req, resp):
+        try:
+            path = self.save()
+            resp.success, resp.message = True, f'saved {os.path.abspath(path)}'
+        except OrientrackError as e:
+            resp.success, resp.message = False, str(e)
+        self.get_logger().info(resp.message)
+        return resp
+
+    def _srv_reset(self, req, resp):
+        self._reset('~/reset service called')
+        resp.success, resp.message = True, 'canvas cleared'
+        return resp
+
+    def _publish_diagnostics(self):
+        now = time.monotonic()
+        rate = sum(1 for t in self._rate_imgs if now - t <= 2.0) / 2.0
+        p50, p99, pmax = self.paint_time.percentiles()
+        cov = float(np.count_nonzero(self.mosaic.wsum)) / self.mosaic.wsum.size
+        level, message = DiagnosticStatus.OK, 'running'
+        if self.frames_in == 0:
+            level, message = DiagnosticStatus.WARN, 'waiting for camera/image_raw'
+        elif len(self.buffer) == 0:
+            level, message = DiagnosticStatus.WARN, 'waiting for orientation'
+        elif self.drops.total():
+            level, message = DiagnosticStatus.WARN, f'{self.drops.total()} frames dropped'
+        values = {
+            'frames_received': self.frames_in,
+            'frames_painted': self.frames_painted,
+            'dropped': self.drops.total(),
+            **self.drops.as_dict(),
+            'missing_input_frames': self.missing_frames,
+            'pending': len(self.pending),
+            'image_rate_hz': f'{rate:.1f}',
+            'orientations_received': self.orient_in,
+            'orientation_buffer': len(self.buffer),
+            'resets': self.resets,
+            'coverage': f'{cov:.4f}',
+            'paint_ms_p50': f'{p50:.3f}',
+            'paint_ms_p99': f'{p99:.3f}',
+            'paint_ms_max': f'{pmax:.3f}',
+            'blend': self.blend,
+        }
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [conv.diagnostic_status(f'{self.get_name()}: panorama',
+                                             self.get_fully_qualified_name(), level, message,
+                                             values)]
+        self.pub_diag.publish(arr)
+
+    def on_shutdown(self):
+        """Save the panorama if configured."""
+        if self.save_on_shutdown:
+            try:
+                path = self.save()
+                print(f'[INFO] [{self.NODE_NAME}]: saved {os.path.abspath(path)}', flush=True)
+            except OrientrackError as e:
+                print(f'[ERROR] [{self.NODE_NAME}]: {e}', flush=True)
+
+
+def main(args=None):
+    """Entry point of ``mosaic_node``."""
+    raise SystemExit(run_node(MosaicNode, args))
+
+
+if __name__ == '__main__':
+    main()
