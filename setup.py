@@ -29,6 +29,8 @@ setup(
             'ukf_node = orientrack_ros.nodes.ukf_node:main',
             'bag_replay = orientrack_ros.nodes.bag_replay:main',
             'mosaic_node = orientrack_ros.nodes.mosaic_node:main',
+            'recorder = orientrack_ros.nodes.recorder:main',
+            'orientrack_graph = orientrack_ros.nodes.graph:main',
             'orientrack = orientrack_ros.cli:main',
         ],
     },

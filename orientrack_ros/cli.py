@@ -24,55 +24,61 @@ def _progress(iterable, desc, total=None):
         return iterable
 
 
-def gyro_only(t, gyro, q0):
-    """Integrate the gyro alone from q0 (the seed's comparison curve)."""
-    from .core import quaternion as quat
-    out = np.empty((t.shape[0], 4))
-    q = np.asarray(q0, dtype=float)
-    out[0] = q
-    dts = np.diff(t)
-    steps = quat.from_rotvec(gyro[:-1] * dts[:, None])
-    for k in range(1, t.shape[0]):
-        q = quat.multiply(q, steps[k - 1])
-        out[k] = q
-    return quat.normalize(out)
-
-
 def cmd_demo(args):
-    """Built-in demo: the synthetic data set through the UKF, errors against the truth."""
+    """The built-in demo: synthetic bag -> bag_replay -> ukf_node -> mosaic_node."""
+    from .demo import run_demo
+    r = run_demo(args.out, duration=args.duration, rate=args.rate, seed=args.seed,
+                 bag=args.bag, single_process=args.single_process)
+    print()
+    print(r['text'])
+    print('wrote ' + ', '.join(r['files']))
+    return 0
+
+
+def cmd_evaluate(args):
+    """Errors and plots of an estimate (recorded or computed here) against ground truth."""
     from .core import estimate_orientation
-    from .core import quaternion as quat
-    from .core.metrics import orientation_errors
-    from .io.synth import SynthConfig, imu_samples
-    cfg = SynthConfig(duration=args.duration, imu_rate=args.rate, seed=args.seed)
-    d = imu_samples(cfg)
-    estimate_orientation(d['t'][:50], d['gyro'][:50], d['accel'][:50])  # compile once
-    t0 = time.perf_counter()
-    q = estimate_orientation(d['t'], d['gyro'], d['accel'])
-    per_step = (time.perf_counter() - t0) / d['t'].shape[0]
-    ukf = orientation_errors(q, d['q'])
-    gyr = orientation_errors(gyro_only(d['t'], d['gyro'], q[0]), d['q'])
-    acc = quat.tilt_from_accel(d['accel'])
-    acc_err = orientation_errors(acc, d['q'])
-    lines = [
-        '# orientrack demo: synthetic data set',
-        '',
-        f'{d["t"].shape[0]} IMU samples at {cfg.imu_rate:g} Hz over {cfg.duration:g} s, seed '
-        f'{cfg.seed}; errors after removing the constant heading offset (deg RMS).',
-        '',
-        '| estimator | total | inclination | heading |',
-        '|---|---|---|---|',
-        f'| orientrack UKF | {ukf.total:.2f} | {ukf.inclination:.2f} | {ukf.heading:.2f} |',
-        f'| gyro only | {gyr.total:.2f} | {gyr.inclination:.2f} | {gyr.heading:.2f} |',
-        f'| accelerometer tilt only | - | {acc_err.inclination:.2f} | - |',
-        '',
-        f'UKF time per step: {per_step * 1e6:.1f} us (batch, one thread).',
-    ]
+    from .evaluation import evaluate, read_streams
+    s = read_streams(args.bag)
+    if s.gt_t is None:
+        raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
+    est_t, est_q, source = s.est_t, s.est_q, f'{s.est_topic} recorded in the bag'
+    if args.estimate:
+        e = read_streams(args.estimate)
+        if e.est_t is None:
+            raise OrientrackError(f'{args.estimate!r} has no /orientation or /imu/data')
+        est_t, est_q, source = e.est_t, e.est_q, f'{e.est_topic} of {args.estimate}'
+    if args.run or est_t is None:
+        if s.imu_t is None:
+            raise OrientrackError(f'{args.bag!r} has no /imu/data_raw to run the filter on')
+        est_q = estimate_orientation(s.imu_t, s.gyro, s.accel)
+        est_t, source = s.imu_t, 'the UKF run here on /imu/data_raw'
+        keep = est_t - est_t[0] >= 1.0    # as the node: the init window is not output
+        est_t, est_q = est_t[keep], est_q[keep]
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, 'report.md'), 'w') as f:
-        f.write('\n'.join(lines) + '\n')
-    print('\n'.join(lines))
-    print(f'\nwrote {os.path.join(args.out, "report.md")}')
+    plot = os.path.join(args.out, 'orientation.png')
+    ev = evaluate(est_t, est_q, s.gt_t, s.gt_q, s.imu_t, s.gyro, s.accel, plot=plot,
+                  title=f'{os.path.basename(os.path.abspath(args.bag))}: {source}',
+                  body_alignment=args.body_alignment)
+    print(f'{args.bag}: {ev.n} estimates ({source}) over {ev.span:.1f} s, deg RMS after '
+          f'heading alignment{" and body alignment" if args.body_alignment else ""}:\n')
+    print(ev.table())
+    print(f'\nwrote {plot}')
+    return 0
+
+
+def cmd_record(args):
+    """Run the recorder node until Ctrl-C."""
+    from .nodes.recorder import main as rec_main
+    ros = ['orientrack-record', '--ros-args', '-p', f'output:={args.output}',
+           '-p', f'storage:={args.storage}', '-p', f'overwrite:={str(args.overwrite).lower()}']
+    if args.topics:
+        ros += ['-p', 'topics:=[' + ', '.join(f"'{t}'" for t in args.topics) + ']']
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    try:
+        rec_main(ros)
+    except SystemExit as e:
+        return e.code or 0
     return 0
 
 
@@ -182,12 +188,35 @@ def build_parser():
     """Build the argparse tree of ``orientrack``."""
     p = argparse.ArgumentParser(prog='orientrack', description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest='cmd', required=True)
-    d = sub.add_parser('demo', help='run the built-in demo on the synthetic data set')
+    d = sub.add_parser('demo', help='run the built-in demo: synthetic bag -> bag_replay -> '
+                       'ukf_node -> mosaic_node, evaluation', description=cmd_demo.__doc__)
     d.add_argument('--out', default='out/demo', help='output folder (default out/demo)')
-    d.add_argument('--duration', type=float, default=40.0, help='seconds of data')
-    d.add_argument('--rate', type=float, default=200.0, help='IMU rate, Hz')
+    d.add_argument('--duration', type=float, default=40.0, help='seconds of synthetic data')
+    d.add_argument('--rate', type=float, default=1.0, help='replay rate factor (default 1)')
     d.add_argument('--seed', type=int, default=0)
+    d.add_argument('--bag', help='replay this bag (e.g. from import-ese650) instead of '
+                   'generating the synthetic one')
+    d.add_argument('--single-process', action='store_true',
+                   help='run the three nodes in one process (orientrack_graph)')
     d.set_defaults(func=cmd_demo)
+    ev = sub.add_parser('evaluate', help='orientation errors and plots against ground truth',
+                        description='Scores the /orientation (or /imu/data) recorded in BAG, '
+                        'or in --estimate, or the UKF run here on /imu/data_raw (--run, or '
+                        'when nothing is recorded), against /ground_truth/orientation.')
+    ev.add_argument('bag', help='bag with /ground_truth/orientation')
+    ev.add_argument('--estimate', help='another bag holding the estimate (e.g. from the '
+                    'recorder)')
+    ev.add_argument('--run', action='store_true', help='run the filter on /imu/data_raw')
+    ev.add_argument('--body-alignment', action='store_true',
+                    help='also remove a constant IMU-to-body rotation (BROAD)')
+    ev.add_argument('--out', default='out/evaluate', help='plot folder (default out/evaluate)')
+    ev.set_defaults(func=cmd_evaluate)
+    r = sub.add_parser('record', help='record the graph outputs (or --topics) to a bag',
+                       description='Runs the recorder node until Ctrl-C.')
+    r.add_argument('--topics', nargs='*', help='absolute topic names (default: the graph '
+                   'outputs)')
+    _bag_output_args(r, 'record')
+    r.set_defaults(func=cmd_record)
     c = sub.add_parser('calibrate', help='fit an ESE 650 calibration against Vicon')
     c.add_argument('--data', default=os.path.join('..', 'shared', 'data', 'ese650'),
                    help='folder with imu/ and vicon/ (default ../shared/data/ese650)')

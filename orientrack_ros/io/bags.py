@@ -134,14 +134,22 @@ class BagSource:
         cannot be converted, it is None and ``error`` says why (the caller counts it).
         """
         conns = [c for c in self.reader.connections if c.topic in set(topics)]
-        for conn, t, raw in self.reader.messages(connections=conns, start=start_ns,
-                                                 stop=stop_ns):
+        for conn, t, raw in self._guarded(self.reader.messages(connections=conns,
+                                                               start=start_ns, stop=stop_ns)):
             try:
                 data = self.to_cdr(raw, conn.msgtype)
             except Exception as e:  # a corrupt or foreign message: counted by the caller
                 yield conn.topic, conn.msgtype, t, None, _one_line(e)
                 continue
             yield conn.topic, conn.msgtype, t, data, ''
+
+    def _guarded(self, it):
+        """Iterate, turning a storage failure half-way (truncated file) into BagError."""
+        try:
+            yield from it
+        except Exception as e:
+            raise BagError(f'cannot read bag {self.path!r} (damaged after the start?): '
+                           f'{_one_line(e)}') from None
 
     def to_cdr(self, raw, msgtype):
         """Jazzy CDR bytes of one recorded message (checked by deserialising it)."""
@@ -164,7 +172,7 @@ class BagSource:
                            f'{sorted(self.topics)!r}')
         conns = [c for c in self.reader.connections if c.topic == topic]
         out = []
-        for conn, t, raw in self.reader.messages(connections=conns):
+        for conn, t, raw in self._guarded(self.reader.messages(connections=conns)):
             try:
                 out.append((t, self.reader.deserialize(raw, conn.msgtype)))
             except Exception as e:
@@ -359,8 +367,3 @@ def convert_bag(src, dst, storage='mcap', overwrite=False):
 def stamp_seconds(msg):
     """header.stamp of a rosbags message in s."""
     return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-
-
-def optional_path(p) -> Optional[str]:
-    """None for '' (an unset string parameter)."""
-    return str(p) if p else None

@@ -117,9 +117,10 @@ class BagReplay(Node):
                                    f'{qos.describe(prof)}')
         if not self.pubs:
             raise SystemExit(f'nothing to play in {path!r}: no topic with an installed type')
-        for w in self.wait_topics:
-            if w not in self.pubs:
-                raise SystemExit(f'wait_for_subscribers names {w!r}, which is not played')
+        absent = [w for w in self.wait_topics if w not in self.pubs]
+        if absent:
+            self.get_logger().info(f'not waiting for subscribers on {absent}: not played')
+            self.wait_topics = [w for w in self.wait_topics if w in self.pubs]
         self.pub_clock = (self.create_publisher(Clock, '/clock', qos.CLOCK)
                           if self.clock_on else None)
         self.clock_period = 1.0 / clock_rate
@@ -226,6 +227,10 @@ class BagReplay(Node):
                     f'time jumps back by {jump:.3f} s')
             if done and not self._stopping:
                 self._finish()
+        except BagError as e:
+            self.get_logger().error(str(e))
+            self.exit_code = 1
+            self._shutdown()
         except Exception as e:  # never die silently in the background
             self.get_logger().error(f'playback failed: {type(e).__name__}: {e}')
             self.exit_code = 1

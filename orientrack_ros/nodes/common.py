@@ -63,15 +63,26 @@ class LatencyStats:
 def run_node(node_cls, args=None):
     """Init rclpy, spin one node, shut down cleanly on SIGINT/SIGTERM; return exit code."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=args if args is not None else sys.argv)
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    try:
+        rclpy.init(args=args if args is not None else sys.argv)
+    except Exception as e:  # RCLError for unparsable --ros-args: one line, no traceback
+        name = getattr(node_cls, 'NODE_NAME', node_cls.__name__)
+        print(f'[ERROR] [{name}]: bad command line: {" ".join(str(e).split())}',
+              file=sys.stderr, flush=True)
+        return 2
     # SIGTERM behaves like SIGINT: a clean shutdown
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = None
     code = 0
     try:
         node = node_cls()
-        rclpy.spin(node)
+        # spin with a timeout: a Python signal handler (SIGTERM) runs only when the
+        # main thread is back in Python, so never block in the wait forever
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.25)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as e:
@@ -89,3 +100,10 @@ def run_node(node_cls, args=None):
             node.destroy_node()
         rclpy.try_shutdown()
     return getattr(node, 'exit_code', code) or code
+
+
+def steady_timer(node, period, callback):
+    """A timer on the steady clock: it keeps firing with use_sim_time when /clock stops
+    (paused or finished replay), which diagnostics and periodic outputs need."""
+    from rclpy.clock import Clock, ClockType
+    return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))

@@ -16,7 +16,7 @@ from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
 from ..core.sync import OrientationBuffer
 from . import conversions as conv
 from . import qos
-from .common import DropCounter, LatencyStats, run_node
+from .common import DropCounter, LatencyStats, run_node, steady_timer
 from .params import declare, log_effective, result
 
 
@@ -55,7 +55,7 @@ class MosaicNode(Node):
         p['height'] = declare(self, 'height', 1024, 'canvas height, px', 8, 16384, True)
         p['projection'] = declare(self, 'projection', 'equirectangular',
                                   f'canvas projection: {", ".join(PROJECTIONS)}', read_only=True)
-        self.blend = declare(self, 'blend', 'feather', f'blending: {", ".join(BLENDS)}')
+        self.blend = declare(self, 'blend', 'two_band', f'blending: {", ".join(BLENDS)}')
         self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
                               'px (0: none)', 0.0, 50.0)
         self.source = declare(self, 'orientation_source', 'orientation',
@@ -151,9 +151,9 @@ class MosaicNode(Node):
                                                  self._on_info, qos.sensor_input('reliable', 5))
         self.create_service(Trigger, '~/save', self._srv_save)
         self.create_service(Trigger, '~/reset', self._srv_reset)
-        self.create_timer(1.0 / rate, self._publish)
-        self.create_timer(diag_period, self._publish_diagnostics)
-        self.create_timer(0.05, self._expire_pending)
+        steady_timer(self, 1.0 / rate, self._publish)
+        steady_timer(self, diag_period, self._publish_diagnostics)
+        steady_timer(self, 0.05, self._expire_pending)
         log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',

@@ -36,3 +36,45 @@ def declare_string_list(node, name, description, read_only=True):
     d = ParameterDescriptor(description=description + ' (default: [])', read_only=read_only)
     value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, d).value
     return list(value) if value else []
+
+
+def params_yaml(node, header=''):
+    """The node's declared parameters as a ``node: ros__parameters:`` YAML text.
+
+    Each value is the declared default, with its description and range as a comment.
+    Empty lists cannot be typed in a params file: they appear commented out.
+    """
+    lines = [f'# {line}' if line else '#' for line in header.splitlines()]
+    lines += [f'{node.get_name()}:', '  ros__parameters:']
+    for name in sorted(node._parameters):
+        if name in ('use_sim_time', 'start_type_description_service'):
+            continue
+        d = node.describe_parameter(name)
+        rng = ''
+        if d.floating_point_range:
+            r = d.floating_point_range[0]
+            rng = f' [{r.from_value!r}, {r.to_value!r}]'
+        elif d.integer_range:
+            r = d.integer_range[0]
+            rng = f' [{r.from_value}, {r.to_value}]'
+        ro = ' (read-only)' if d.read_only else ''
+        lines.append(f'    # {d.description}{rng}{ro}')
+        p = node.get_parameter_or(name, None)
+        v = p.value if p is not None else None
+        if v is None or (isinstance(v, (list, tuple)) and len(v) == 0):
+            lines.append(f'    # {name}: []')
+        else:
+            lines.append(f'    {name}: {_yaml_value(v)}')
+    return '\n'.join(lines) + '\n'
+
+
+def _yaml_value(v):
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, str):
+        return "''" if v == '' else repr(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)) or hasattr(v, 'tolist'):
+        return '[' + ', '.join(_yaml_value(x) for x in list(v)) + ']'
+    return str(v)

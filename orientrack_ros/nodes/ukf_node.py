@@ -16,7 +16,7 @@ from ..core.errors import OrientrackError
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
-from .common import DropCounter, LatencyStats, run_node
+from .common import DropCounter, LatencyStats, run_node, steady_timer
 from .params import declare, log_effective, result
 
 #: UKF parameters: description, range
@@ -121,7 +121,7 @@ class UkfNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
         self.sub = self.create_subscription(Imu, 'imu/data_raw', self._on_imu, in_qos)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
-        self.timer = self.create_timer(diag_period, self._publish_diagnostics)
+        self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
             'min_accel', 'max_gyro', 'input_reliability', 'input_depth', 'diagnostics_period'])
@@ -305,6 +305,9 @@ class UkfNode(Node):
             self.pub_rpy.publish(conv.make_rpy(msg.header.stamp, self.world_frame,
                                                quat.to_euler(q)))
         self.published += 1
+
+    def on_shutdown(self):
+        """Nothing to save: the filter state is not persisted."""
 
     # diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
