@@ -11,7 +11,7 @@ ukf_node:
     # accel low-pass time constant in the gyro-strapdown frame, s [0.001, 100.0]
     accel_tau: 3.0
     # gyro bias random walk, rad/s/sqrt(s) [1e-09, 1.0]
-    bias_noise: 5e-05
+    bias_noise: 5.0e-05
     # period of /diagnostics, s [0.05, 3600.0] (read-only)
     diagnostics_period: 1.0
     # keep the gyro bias in the filter state
@@ -53,7 +53,7 @@ ukf_node:
     # cap of the quaternion-mean iterations [1, 100]
     max_iterations: 20
     # quaternion-mean convergence threshold, rad [1e-15, 0.01]
-    mean_tolerance: 1e-09
+    mean_tolerance: 1.0e-09
     # |a| below this (m/s^2) is a zero vector: dropped [0.0, 100.0]
     min_accel: 0.1
     # initial bias std when the start is not at rest, rad/s [1e-06, 10.0]

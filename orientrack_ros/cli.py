@@ -8,7 +8,6 @@ import argparse
 import glob
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -25,7 +24,7 @@ def _progress(iterable, desc, total=None):
 
 
 def cmd_demo(args):
-    """The built-in demo: synthetic bag -> bag_replay -> ukf_node -> mosaic_node."""
+    """Run the built-in demo: synthetic bag -> bag_replay -> ukf_node -> mosaic_node."""
     from .demo import run_demo
     r = run_demo(args.out, duration=args.duration, rate=args.rate, seed=args.seed,
                  bag=args.bag, single_process=args.single_process)
@@ -143,7 +142,7 @@ def cmd_import_broad(args):
 
 
 def cmd_synth(args):
-    """The built-in synthetic data set -> rosbag2 bag."""
+    """Write the built-in synthetic data set as a rosbag2 bag."""
     from .io.importers import write_synth
     from .io.synth import SynthConfig
     scene = None
@@ -159,7 +158,7 @@ def cmd_synth(args):
 
 
 def load_image_rgb(path):
-    """An image file as (H, W, 3) uint8 RGB; OrientrackError if unreadable."""
+    """Read an image file as (H, W, 3) uint8 RGB; OrientrackError if unreadable."""
     import cv2
     if not os.path.isfile(path):
         raise OrientrackError(f'no such image: {path!r}')

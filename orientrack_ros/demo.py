@@ -34,7 +34,7 @@ def ros_env(domain_id=None):
 
 
 def executable(name):
-    """An installed console script: beside this Python, else on PATH."""
+    """Find an installed console script: beside this Python, else on PATH."""
     p = os.path.join(os.path.dirname(sys.executable), name)
     if os.path.exists(p):
         return p
@@ -45,7 +45,7 @@ def executable(name):
 
 
 def config_file(name):
-    """An installed ``share/orientrack_ros/config/<name>``, or the source tree's."""
+    """Find the installed ``share/orientrack_ros/config/<name>``, or the source tree's."""
     here = os.path.dirname(os.path.abspath(__file__))
     for c in (os.path.join(sys.prefix, 'share', 'orientrack_ros', 'config', name),
               os.path.join(here, '..', 'config', name)):
@@ -71,7 +71,7 @@ class Proc:
             return f.read()
 
     def wait_for(self, text, timeout):
-        """True once ``text`` is in the output."""
+        """Wait until ``text`` is in the output; return whether it came."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if text in self.text():
@@ -205,7 +205,7 @@ def _diag(diags, suffix):
 
 def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_process=False,
              domain_id=None, log=print):
-    """The demo end to end; returns the report dict (errors, counts, times, paths)."""
+    """Run the demo end to end; return the report dict (errors, counts, times, paths)."""
     from .evaluation import evaluate, read_streams
     from .io.importers import write_synth
     from .io.synth import SynthConfig
@@ -259,6 +259,7 @@ def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_p
 def demo_report(r, single_process, rate):
     """report.md of a demo run."""
     u, m = r.get('ukf', {}), r.get('mosaic', {})
+    reasons = ', '.join(f'{k[6:]}: {v}' for k, v in m.items() if k.startswith('drops.'))
     lines = ['# orientrack demo', '',
              f'Input `{r["bag"]}` replayed at rate {rate:g} through bag_replay -> ukf_node -> '
              f'mosaic_node ({"one process" if single_process else "three processes"} over '
@@ -278,8 +279,7 @@ def demo_report(r, single_process, rate):
               f'{u.get("latency_p99_ms", "?")} ms |',
               f'| camera frames received / stitched / dropped | {m.get("frames_received", "?")} '
               f'/ {m.get("frames_painted", "?")} / {m.get("dropped", "?")} |',
-              f'| frame drops by reason | '
-              f'{", ".join(f"{k[6:]}: {v}" for k, v in m.items() if k.startswith("drops.")) or "none"} |',
+              f'| frame drops by reason | {reasons or "none"} |',
               f'| stitching time per frame p50 / p99 | {m.get("paint_ms_p50", "?")} / '
               f'{m.get("paint_ms_p99", "?")} ms |',
               f'| panorama coverage | {100 * r.get("coverage", 0):.1f} % of the sphere |',

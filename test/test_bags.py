@@ -67,7 +67,6 @@ def test_truncated_mcap_and_corrupt_sqlite_are_refused(tmp_path):
         BagSource(tmp_path / 's')
 
 
-
 @need_ros1
 def test_requested_topic_missing_from_the_bag(tmp_path):
     with BagSource(ROS1_BAG) as b, pytest.raises(BagError, match="'/not/there'.* not in"):

@@ -26,12 +26,14 @@ def colcon_install(tmp_path_factory):
 
 def test_colcon_build_installs_what_ros2_run_needs(colcon_install):
     inst = colcon_install
-    for exe in ('ukf_node', 'orientrack'):
+    for exe in EXECUTABLES:
         p = inst / 'lib' / PKG / exe
         assert p.is_file() and os.access(p, os.X_OK), p
     assert (inst / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
     assert (inst / 'share' / PKG / 'package.xml').is_file()
-    assert (inst / 'share' / PKG / 'config' / 'ukf_node.yaml').is_file()
+    for node in ('ukf_node', 'bag_replay', 'mosaic_node'):
+        assert (inst / 'share' / PKG / 'config' / f'{node}.yaml').is_file()
+    assert (inst / 'share' / PKG / 'launch' / 'orientrack.launch.py').is_file()
 
 
 def test_ament_index_finds_the_colcon_install(colcon_install):
@@ -68,10 +70,85 @@ def test_colcon_installed_node_starts_and_stops(colcon_install, tmp_path):
         env=env, capture_output=True, text=True, cwd=tmp_path).stdout
 
 
+EXECUTABLES = ('ukf_node', 'bag_replay', 'mosaic_node', 'orientrack', 'recorder',
+               'orientrack_graph')
+
+
+def test_pip_install_puts_every_executable_in_the_venv():
+    for exe in EXECUTABLES:
+        assert os.access(os.path.join(VENV_BIN, exe), os.X_OK), exe
+
+
+def test_launch_file_parses_and_names_what_exists():
+    import ast
+    import re
+    path = os.path.join(ROOT, 'launch', 'orientrack.launch.py')
+    tree = ast.parse(open(path).read())
+    nodes = [c for c in ast.walk(tree) if isinstance(c, ast.Call)
+             and getattr(c.func, 'id', '') == 'Node']
+    exes = {k.value.value for c in nodes for k in c.keywords if k.arg == 'executable'}
+    assert exes == {'ukf_node', 'mosaic_node', 'bag_replay'}
+    setup = open(os.path.join(ROOT, 'setup.py')).read()
+    for e in exes:
+        assert re.search(rf"'{e} = orientrack_ros\.", setup), e
+    yamls = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant)
+             and isinstance(c.value, str) and c.value.endswith('.yaml')}
+    assert yamls == {f'{e}.yaml' for e in exes}
+    for y in yamls:
+        assert os.path.isfile(os.path.join(ROOT, 'config', y))
+    fn = [f for f in tree.body if isinstance(f, ast.FunctionDef)]
+    assert [f.name for f in fn] == ['generate_launch_description']
+
+
+def test_config_files_hold_every_declared_parameter_with_its_default(tmp_path):
+    code = '''
+import os, sys, yaml, rclpy
+from rclpy.parameter import Parameter
+from orientrack_ros.nodes.bag_replay import BagReplay
+from orientrack_ros.nodes.mosaic_node import MosaicNode
+from orientrack_ros.nodes.ukf_node import UkfNode
+from orientrack_ros.io.importers import write_synth
+from orientrack_ros.io.synth import SynthConfig
+write_synth(sys.argv[2], SynthConfig(duration=2.0, still_time=1.0))
+rclpy.init()
+bad = []
+for cls in (BagReplay, MosaicNode, UkfNode):
+    kw = {'parameter_overrides': [Parameter('bag', value=sys.argv[2])]} \\
+        if cls is BagReplay else {}
+    n = cls(**kw)
+    cfg = yaml.safe_load(open(os.path.join(sys.argv[1], n.get_name() + '.yaml')))
+    vals = cfg[n.get_name()]['ros__parameters']
+    for name in n._parameters:
+        if name in ('use_sim_time', 'start_type_description_service', 'bag'):
+            continue
+        v = n.get_parameter_or(name, None)
+        v = v.value if v is not None else None
+        if v in (None, []):
+            continue
+        if name not in vals:
+            bad.append(f'{n.get_name()}.{name} missing')
+        elif list(v) != list(vals[name]) if isinstance(v, (list, tuple)) else v != vals[name]:
+            bad.append(f'{n.get_name()}.{name}: yaml {vals[name]!r} != default {v!r}')
+    extra = set(vals) - set(n._parameters)
+    bad += [f'{n.get_name()}.{e} not declared' for e in extra]
+    if hasattr(n, 'on_shutdown'):
+        n.on_shutdown()
+    n.destroy_node()
+rclpy.shutdown()
+print(bad)
+'''
+    r = subprocess.run([sys.executable, '-c', code, os.path.join(ROOT, 'config'),
+                        str(tmp_path / 'bag')], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == '[]', r.stdout
+
+
 def test_core_and_io_import_without_ros():
     code = ('import sys; sys.modules["rclpy"] = None\n'
             'import orientrack_ros.core, orientrack_ros.core.calibration, '
-            'orientrack_ros.core.metrics, orientrack_ros.io.datasets, orientrack_ros.io.synth\n'
+            'orientrack_ros.core.metrics, orientrack_ros.io.datasets, orientrack_ros.io.synth, '
+            'orientrack_ros.core.panorama, orientrack_ros.core.sync, orientrack_ros.io.bags, '
+            'orientrack_ros.io.importers, orientrack_ros.evaluation\n'
             'from orientrack_ros.core import estimate_orientation\n'
             'assert not any(m.startswith("rclpy") for m in sys.modules if sys.modules[m])\n'
             'print("ok")')

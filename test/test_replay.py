@@ -139,7 +139,8 @@ def test_pause_play_next_resume(tmp_path, bags, peer):
 def test_bad_bags_exit_nonzero_with_one_line(tmp_path):
     (tmp_path / 'empty').mkdir()
     (tmp_path / 'notes.txt').write_text('x')
-    cases = [("''", 'no bag given'), ('', 'bad command line'), (str(tmp_path / 'missing'), 'no such bag'),
+    cases = [("''", 'no bag given'), ('', 'bad command line'),
+             (str(tmp_path / 'missing'), 'no such bag'),
              (str(tmp_path / 'empty'), 'empty folder'),
              (str(tmp_path / 'notes.txt'), 'unknown storage')]
     if os.path.isfile(ROS1_BAG):

@@ -54,8 +54,8 @@ class Camera:
         if self.width < 2 or self.height < 2:
             raise OrientrackError(f'camera size must be at least 2x2, got '
                                   f'{self.width}x{self.height}')
-        if not (self.fx > 0 and self.fy > 0 and math.isfinite(self.fx + self.fy + self.cx
-                                                                + self.cy)):
+        finite = math.isfinite(self.fx + self.fy + self.cx + self.cy)
+        if not (self.fx > 0 and self.fy > 0 and finite):
             raise OrientrackError(f'focal lengths must be positive and finite, got '
                                   f'fx={self.fx!r}, fy={self.fy!r}')
         return self
@@ -97,7 +97,7 @@ def camera_matrix(q, extrinsic=None):
 
 
 def render_view(scene, q, cam, extrinsic=None, supersample=2):
-    """The image a camera with orientation q sees of an equirectangular scene.
+    """Render the image a camera with orientation q sees of an equirectangular scene.
 
     :param scene: (H, W, 3) uint8 equirectangular image (the conventions above).
     :param supersample: rays per pixel side, averaged (anti-aliasing).
@@ -146,8 +146,11 @@ class ViewRenderer:
 
 
 def procedural_scene(width=2048, height=1024, seed=0):
-    """A 360-degree test scene the package makes itself: sky, hills, textured ground,
-    coloured landmarks. Rich in detail at every azimuth, so stitching errors show."""
+    """Make the package's own 360-degree test scene (equirectangular, uint8 RGB).
+
+    Sky, hills, textured ground and coloured landmarks: rich in detail at every
+    azimuth, so stitching errors show.
+    """
     rng = np.random.default_rng(seed)
     az, el = canvas_angles(width, height)
     A, E = np.meshgrid(az, el)
@@ -360,7 +363,7 @@ class Mosaic:
         return self.wsum > 0
 
     def render(self):
-        """The panorama (H, W, 3) uint8 (black where unpainted) and its coverage mask."""
+        """Return the panorama (H, W, 3) uint8 (black where unpainted) and its coverage."""
         import cv2
         cov = self.coverage()
         if self.mode == 0:

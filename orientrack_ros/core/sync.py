@@ -20,7 +20,7 @@ class OrientationBuffer:
         self._q = collections.deque(maxlen=int(max_len))
 
     def __len__(self):
-        """Samples held."""
+        """Return the number of samples held."""
         return len(self._t)
 
     def clear(self):

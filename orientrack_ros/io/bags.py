@@ -10,7 +10,6 @@ import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -25,7 +24,7 @@ class BagError(OrientrackError):
 
 
 def jazzy_typestore():
-    """The ROS 2 Jazzy type store (not ``LATEST``: that is a newer distro)."""
+    """Return the ROS 2 Jazzy type store (not ``LATEST``: that is a newer distro)."""
     from rosbags.typesys import Stores, get_typestore
     return get_typestore(Stores.ROS2_JAZZY)
 
@@ -66,7 +65,7 @@ def bag_kind(path):
 
 
 def message_class(msgtype):
-    """The rclpy message class of ``pkg/msg/Name``, or None if it is not installed."""
+    """Import the rclpy message class of ``pkg/msg/Name``; None if not installed."""
     import importlib
     parts = msgtype.split('/')
     if len(parts) != 3:
@@ -162,7 +161,7 @@ class BagSource:
         return bytes(raw)
 
     def deserialize(self, raw, msgtype):
-        """Recorded bytes to a rosbags message object (for offline tools)."""
+        """Deserialize recorded bytes to a rosbags message object (offline tools)."""
         return self.reader.deserialize(raw, msgtype)
 
     def read_topic(self, topic):
@@ -202,7 +201,7 @@ def _one_line(e):
 
 
 def qos_profile(reliable=True, depth=10, transient_local=False):
-    """A rosbags ``Qos`` to record with a topic (what ``ros2 bag record`` stores)."""
+    """Build a rosbags ``Qos`` to record with a topic (as ``ros2 bag record`` does)."""
     from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                     QosReliability, QosTime)
     zero = QosTime(sec=0, nsec=0)

@@ -62,8 +62,10 @@ def _noop(it, desc=None, total=None):
 def write_bag(out, t, gyro, accel, gt_t=None, gt_q=None, cam_t=None, frames=None,
               camera=None, mag=None, storage='mcap', overwrite=False, progress=_noop,
               gyro_var=0.0, accel_var=0.0):
-    """Write one recording in the layout above; ``frames`` is an iterable of (H, W, 3)
-    uint8 images (may be a generator, rendered on the fly) matching ``cam_t``.
+    """Write one recording in the layout above.
+
+    ``frames`` is an iterable of (H, W, 3) uint8 images (may be a generator, rendered
+    on the fly) matching ``cam_t``.
 
     :returns: :class:`ImportSummary`.
     """
@@ -162,8 +164,11 @@ def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap'
 
 def import_broad(path, out, start_time=1000.0, storage='mcap', overwrite=False,
                  progress=_noop):
-    """BROAD trial ``.mat`` -> bag. BROAD time starts at 0; ``start_time`` is added
-    because a zero stamp means "no time" in ROS."""
+    """Convert a BROAD trial ``.mat`` to a bag.
+
+    BROAD time starts at 0; ``start_time`` is added because a zero stamp means "no
+    time" in ROS.
+    """
     from .datasets import load_broad, load_mat
     rec = load_broad(path)
     d = load_mat(path, ['imu_mag'])
@@ -179,7 +184,7 @@ def import_broad(path, out, start_time=1000.0, storage='mcap', overwrite=False,
 
 def write_synth(out, cfg=None, scene=None, storage='mcap', overwrite=False, progress=_noop,
                 t0=1000.0):
-    """The built-in synthetic data set (see :mod:`orientrack_ros.io.synth`) -> bag.
+    """Write the built-in synthetic data set (:mod:`orientrack_ros.io.synth`) as a bag.
 
     :param scene: equirectangular (H, W, 3) uint8 image, or None for the procedural one.
     """

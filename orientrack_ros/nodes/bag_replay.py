@@ -23,8 +23,11 @@ NS = 1_000_000_000
 
 
 def recorded_qos(info, reliability='', depth=0):
-    """rclpy QoS of a replayed topic: the recorded one when publishers agreed, else the
-    ROS 1 latching flag, else reliable depth 10; then the overrides."""
+    """Choose the QoS of a replayed topic.
+
+    The recorded one when the recorded publishers agreed, else the ROS 1 latching
+    flag, else reliable depth 10; then the overrides.
+    """
     from rosbags.interfaces import QosDurability, QosReliability
     rel = ReliabilityPolicy.RELIABLE
     dur = DurabilityPolicy.VOLATILE
@@ -157,7 +160,7 @@ class BagReplay(Node):
 
     # timing ---------------------------------------------------------------------
     def bag_now(self):
-        """Current playback time in bag ns."""
+        """Return the current playback time in bag ns."""
         if self._paused:
             return self._paused_at
         return self._anchor_bag + int((time.monotonic() - self._anchor_wall) * self.rate * NS)

@@ -103,7 +103,10 @@ def run_node(node_cls, args=None):
 
 
 def steady_timer(node, period, callback):
-    """A timer on the steady clock: it keeps firing with use_sim_time when /clock stops
-    (paused or finished replay), which diagnostics and periodic outputs need."""
+    """Create a timer on the steady clock.
+
+    It keeps firing with use_sim_time when /clock stops (paused or finished replay),
+    which diagnostics and periodic outputs need.
+    """
     from rclpy.clock import Clock, ClockType
     return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))

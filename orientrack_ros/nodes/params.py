@@ -39,7 +39,7 @@ def declare_string_list(node, name, description, read_only=True):
 
 
 def params_yaml(node, header=''):
-    """The node's declared parameters as a ``node: ros__parameters:`` YAML text.
+    """Write the node's declared parameters as ``node: ros__parameters:`` YAML text.
 
     Each value is the declared default, with its description and range as a comment.
     Empty lists cannot be typed in a params file: they appear commented out.
@@ -74,7 +74,10 @@ def _yaml_value(v):
     if isinstance(v, str):
         return "''" if v == '' else repr(v)
     if isinstance(v, float):
-        return repr(v)
+        r = repr(v)
+        if 'e' in r and '.' not in r:   # YAML 1.1 reads 5e-05 as a string
+            r = r.replace('e', '.0e')
+        return r
     if isinstance(v, (list, tuple)) or hasattr(v, 'tolist'):
         return '[' + ', '.join(_yaml_value(x) for x in list(v)) + ']'
     return str(v)

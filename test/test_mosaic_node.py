@@ -1,0 +1,195 @@
+"""mosaic_node in its own process, fed orientation and images over DDS."""
+
+import signal
+import time
+
+import cv2
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import QuaternionStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosutil import NodeProcess, Spinner, diagnostics_values
+from sensor_msgs.msg import Image
+from std_srvs.srv import Trigger
+
+from orientrack_ros.core import panorama as P
+from orientrack_ros.core import quaternion as quat
+
+W, H = 512, 256
+CAM = P.Camera.from_hfov(160, 120, 60.0)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+RELIABLE = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def set_stamp(msg, t):
+    msg.header.stamp.sec = int(np.floor(t))
+    msg.header.stamp.nanosec = int(round((t - np.floor(t)) * 1e9)) % 1_000_000_000
+
+
+def q_msg(t, q, frame='odom'):
+    m = QuaternionStamped()
+    set_stamp(m, t)
+    m.header.frame_id = frame
+    m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w = (float(v) for v in q)
+    return m
+
+
+def img_msg(t, rgb, encoding='rgb8', pad=0):
+    conv = {'rgb8': rgb, 'bgr8': rgb[:, :, ::-1], 'mono8': rgb[:, :, :1],
+            'rgba8': np.dstack([rgb, np.full(rgb.shape[:2], 255, np.uint8)]),
+            'bgra8': np.dstack([rgb[:, :, ::-1], np.full(rgb.shape[:2], 255, np.uint8)])}
+    a = np.ascontiguousarray(conv[encoding])
+    h, w = a.shape[:2]
+    rows = a.reshape(h, -1)
+    if pad:
+        rows = np.hstack([rows, np.zeros((h, pad), np.uint8)])
+    m = Image()
+    set_stamp(m, t)
+    m.header.frame_id = 'camera_optical'
+    m.height, m.width, m.encoding = h, w, encoding
+    m.step = rows.shape[1]
+    m.data = rows.tobytes()
+    return m
+
+
+def trajectory(t):
+    return quat.from_euler(np.stack([0.05 * np.sin(t), 0.3 * np.sin(0.7 * t), 1.3 * t], -1))
+
+
+@pytest.fixture
+def mosaic(tmp_path):
+    node = NodeProcess('mosaic_node', [
+        '--ros-args', '-p', f'width:={W}', '-p', f'height:={H}', '-p', 'publish_rate:=5.0',
+        '-p', 'diagnostics_period:=0.2', '-p', 'image_reliability:=reliable',
+        '-p', 'image_depth:=100', '-p', f'save_path:={tmp_path / "pano.png"}',
+        '-p', 'save_on_shutdown:=true', '-p', f'hfov_deg:={60.0}'], log_dir=str(tmp_path))
+    peer = Spinner()
+    g = {'node': node, 'peer': peer, 'tmp': tmp_path,
+         'pano': peer.collect(Image, 'panorama', LATCHED),
+         'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+         'q': peer.node.create_publisher(QuaternionStamped, 'orientation', RELIABLE),
+         'img': peer.node.create_publisher(Image, 'camera/image_raw', RELIABLE)}
+    assert peer.wait_for_subscriber(g['img']) and peer.wait_for_subscriber(g['q']), \
+        node.output()
+    assert peer.wait_for(lambda: g['diag'], 20), node.output()
+    yield g
+    peer.close()
+    node.stop()
+
+
+def diag(g):
+    return diagnostics_values(g['diag'], 'panorama')
+
+
+def feed(g, t0, t1, scene, encoding='rgb8', frame_rate=10.0, rate=100.0):
+    """Orientation at `rate`, frames at `frame_rate` from t0 to t1, in stamp order."""
+    ts = np.arange(t0, t1, 1.0 / rate)
+    tf = set(np.round(np.arange(t0 + 0.013, t1 - 0.02, 1.0 / frame_rate), 6))
+    qs = trajectory(ts)
+    frames = 0
+    for k, t in enumerate(ts):
+        g['q'].publish(q_msg(t, qs[k]))
+        for f in [x for x in tf if t - 0.01 < x <= t]:
+            # the frame is rendered at its own stamp: the node must slerp to match it
+            view = P.render_view(scene, trajectory(np.array([f]))[0], CAM, supersample=1)
+            g['img'].publish(img_msg(f, view, encoding))
+            frames += 1
+        time.sleep(0.002)
+    return frames
+
+
+def test_panorama_from_orientation_and_frames(mosaic):
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    n = feed(g, 100.0, 105.0, scene)
+    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) == n - 0, 10), \
+        (diag(g), n, g['node'].output())
+    time.sleep(0.5)
+    m = g['pano'][-1]
+    assert (m.width, m.height, m.encoding) == (W, H, 'rgb8')
+    assert m.header.frame_id == 'odom'
+    img = np.frombuffer(bytes(m.data), np.uint8).reshape(H, W, 3)
+    cov = np.any(img > 0, axis=2)
+    assert cov.mean() > 0.25
+    err = img[cov].astype(float) - scene[cov].astype(float)
+    assert 10 * np.log10(255 ** 2 / np.mean(err ** 2)) > 26.0
+    # a viewer joining late still gets the latest panorama (transient local)
+    late = g['peer'].collect(Image, 'panorama', LATCHED)
+    assert g['peer'].wait_for(lambda: late, 5)
+    assert diag(g)['dropped'] == '0'
+
+
+def test_bad_images_are_counted_by_reason_and_good_ones_still_work(mosaic):
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    feed(g, 200.0, 200.5, scene, frame_rate=0.5)         # orientation history, one frame
+    good = P.render_view(scene, trajectory(np.array([200.2]))[0], CAM, supersample=1)
+    bad = []
+    m = img_msg(200.21, good)
+    m.encoding = 'yuv422_weird'
+    bad.append(m)
+    m = img_msg(200.22, good)
+    m.step = 10
+    bad.append(m)
+    m = img_msg(200.23, good)
+    m.data = bytes(m.data)[:-7]
+    bad.append(m)
+    m = img_msg(200.24, good)
+    m.height = m.width = 0
+    m.step = 0
+    m.data = b''
+    bad.append(m)
+    for m in bad:
+        g['img'].publish(m)
+    # other encodings, row padding and a size change are fine
+    g['img'].publish(img_msg(200.25, good, 'bgr8'))
+    g['img'].publish(img_msg(200.26, good, 'mono8', pad=32))
+    g['img'].publish(img_msg(200.27, good, 'bgra8', pad=4))
+    g['img'].publish(img_msg(200.28, cv2.resize(good, (80, 60)), 'rgba8'))
+    d = g['peer'].wait_for(lambda: diag(g) if int(diag(g).get('frames_painted', 0)) >= 5
+                           else None, 10)   # the first frame and the four good ones
+    assert d, (diag(g), g['node'].output())
+    assert d['drops.unknown_encoding'] == '1'
+    assert d['drops.bad_step'] == '1'
+    assert d['drops.bad_data_size'] == '1'
+    assert d['drops.zero_size'] == '1'
+    assert 'image size changed' in g['node'].output()
+    assert g['node'].alive()
+
+
+def test_time_jump_back_resets_and_reset_service_clears(mosaic):
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    feed(g, 300.0, 301.0, scene)
+    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 0)) > 0.02, 10)
+    feed(g, 290.0, 290.5, scene)                         # a bag loop: time goes back
+    assert g['node'].wait_for_output('time jumped back', 5), g['node'].output()
+    assert g['peer'].wait_for(lambda: int(diag(g).get('resets', 0)) >= 1, 5)
+    cli = g['peer'].node.create_client(Trigger, '/mosaic_node/reset')
+    assert cli.wait_for_service(10)
+    fut = cli.call_async(Trigger.Request())
+    assert g['peer'].wait_for(fut.done, 5) and fut.result().success
+    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 1)) == 0.0, 5)
+
+
+def test_frames_without_orientation_are_dropped_and_counted(mosaic):
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    view = P.render_view(scene, trajectory(np.array([400.0]))[0], CAM, supersample=1)
+    for k in range(3):
+        g['img'].publish(img_msg(400.0 + 0.1 * k, view))
+    assert g['peer'].wait_for(lambda: diag(g).get('drops.no_orientation') == '3', 5), diag(g)
+
+
+def test_sigterm_saves_the_panorama(mosaic):
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    feed(g, 500.0, 501.0, scene)
+    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) > 3, 10)
+    assert g['node'].stop(signal.SIGTERM) == 0
+    png = cv2.imread(str(g['tmp'] / 'pano.png'), cv2.IMREAD_UNCHANGED)
+    assert png.shape == (H, W, 4)
+    alpha = png[:, :, 3]
+    assert 0.01 < (alpha == 255).mean() < 0.9 and set(np.unique(alpha)) <= {0, 255}

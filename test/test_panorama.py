@@ -1,0 +1,160 @@
+"""Panorama geometry and the mosaic canvas (numpy, no ROS)."""
+
+import os
+
+import numpy as np
+import pytest
+from conftest import DATA
+
+from orientrack_ros.core import panorama as P
+from orientrack_ros.core import quaternion as quat
+from orientrack_ros.core.errors import OrientrackError
+from orientrack_ros.core.sync import OrientationBuffer
+
+W, H = 512, 256
+CAM = P.Camera.from_hfov(160, 120, 60.0)
+
+
+def psnr(a, b, mask):
+    err = a[mask].astype(float) - b[mask].astype(float)
+    return 10 * np.log10(255.0 ** 2 / np.mean(err ** 2))
+
+
+def test_projection_conventions():
+    # east (+x) at the centre column, north (+y) half-way to the left edge, up at the top
+    u, v = P.world_to_canvas(np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [-1.0, 0, 0]]),
+                             W, H)
+    assert u[0] == pytest.approx(W / 2) and v[0] == pytest.approx(H / 2)
+    assert u[1] == pytest.approx(W / 4)
+    assert v[2] == pytest.approx(0.0)
+    assert u[3] % W == pytest.approx(0.0)
+    az, el = P.canvas_angles(W, H)
+    assert az[W // 2] == pytest.approx(-np.pi / W)
+    assert el[0] == pytest.approx(np.pi / 2 - np.pi / H / 2)
+    # the camera looks along body +x: the image centre sees the body x axis
+    m = P.camera_matrix(quat.from_euler([0.0, 0.0, 0.0]))
+    assert np.allclose(m @ np.array([1.0, 0, 0]), [0, 0, 1])      # optical z
+    assert np.allclose(m @ np.array([0, -1.0, 0]), [1, 0, 0])     # optical x = body -y
+    assert np.allclose(m @ np.array([0, 0, -1.0]), [0, 1, 0])     # optical y = body -z
+
+
+def test_yawed_camera_paints_where_the_convention_says():
+    mosaic = P.Mosaic(W, H, blend='overwrite')
+    frame = np.full((CAM.height, CAM.width, 3), 200, np.uint8)
+    mosaic.add(frame, quat.from_euler([0, 0, np.pi / 2]), CAM)   # looking north
+    cols = np.nonzero(mosaic.coverage().any(axis=0))[0]
+    assert abs(np.mean(cols) - W / 4) < 2                         # centred on u = W/4
+    assert np.ptp(cols) == pytest.approx(W * 60 / 360, abs=3)     # 60 degrees wide
+
+
+def test_footprint_finds_every_pixel_a_frame_paints():
+    scene = P.procedural_scene(W, H, seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        q = quat.from_euler(rng.uniform([-0.5, -1.5, -np.pi], [0.5, 1.5, np.pi]))
+        frame = P.render_view(scene, q, CAM, supersample=1)
+        fast = P.Mosaic(W, H, blend='feather')
+        fast.add(frame, q, CAM)
+        full = P.Mosaic(W, H, blend='feather')
+        full.footprint = lambda q, cam: (np.arange(H), np.arange(W))   # brute force
+        full.add(frame, q, CAM)
+        assert np.array_equal(fast.coverage(), full.coverage())
+        assert np.allclose(fast.acc, full.acc)
+
+
+def test_frames_across_the_seam_and_over_the_pole():
+    mosaic = P.Mosaic(W, H, blend='feather')
+    frame = np.full((CAM.height, CAM.width, 3), 90, np.uint8)
+    mosaic.add(frame, quat.from_euler([0, 0, np.pi]), CAM)        # looking west: wraps
+    cov = mosaic.coverage()
+    assert cov[:, :5].any() and cov[:, -5:].any()
+    mosaic.reset()
+    mosaic.add(frame, quat.from_euler([0, -np.pi / 2, 0]), CAM)   # looking straight up
+    cov = mosaic.coverage()
+    assert cov[0].all()                                           # the whole top row
+    assert not cov[H // 2:].any()
+
+
+@pytest.mark.parametrize('blend', P.BLENDS)
+def test_stitching_known_rotations_reproduces_the_scene(blend):
+    scene = P.procedural_scene(1024, 512, seed=2)
+    cam = P.Camera.from_hfov(320, 240, 60.0)
+    mosaic = P.Mosaic(1024, 512, blend=blend)
+    for yaw in np.arange(0, 360, 30):
+        for pitch in (-25, 25):
+            q = quat.from_euler(np.radians([5.0, pitch, yaw]))
+            mosaic.add(P.render_view(scene, q, cam), q, cam)
+    img, cov = mosaic.render()
+    assert cov.mean() > 0.45
+    assert psnr(img, scene, cov) > 30.0
+
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(DATA, 'panoramas', 'examplepano.jpg')),
+                    reason='examplepano.jpg not present')
+def test_real_panorama_psnr_above_30db():
+    import cv2
+    src = cv2.cvtColor(cv2.imread(os.path.join(DATA, 'panoramas', 'examplepano.jpg')),
+                       cv2.COLOR_BGR2RGB)
+    ref = cv2.resize(src, (2048, 1024), interpolation=cv2.INTER_AREA)
+    cam = P.Camera.from_hfov(320, 240, 60.0)
+    mosaic = P.Mosaic(blend='two_band')
+    for yaw in np.arange(0, 360, 24):
+        for pitch in (-30, 0, 30):
+            q = quat.from_euler(np.radians([3.0, pitch, yaw]))
+            mosaic.add(P.render_view(src, q, cam, supersample=3), q, cam)
+    img, cov = mosaic.render()
+    assert cov.mean() > 0.5
+    assert psnr(img, ref, cov) > 30.0
+
+
+def test_wrong_orientation_is_visible_as_error():
+    scene = P.procedural_scene(1024, 512, seed=2)
+    cam = P.Camera.from_hfov(320, 240, 60.0)
+    mosaic = P.Mosaic(1024, 512)
+    for yaw in np.arange(0, 360, 30):
+        q = quat.from_euler(np.radians([0.0, 0.0, yaw]))
+        bad = quat.from_euler(np.radians([0.0, 0.0, yaw + 2.0]))   # 2 degrees off
+        mosaic.add(P.render_view(scene, q, cam), bad, cam)
+    img, cov = mosaic.render()
+    assert psnr(img, scene, cov) < 22.0
+
+
+def test_bad_arguments_raise_clear_errors():
+    with pytest.raises(OrientrackError, match='blend'):
+        P.Mosaic(W, H, blend='magic')
+    with pytest.raises(OrientrackError, match='projection'):
+        P.Mosaic(W, H, projection='fisheye')
+    with pytest.raises(OrientrackError, match='rotation'):
+        P.Mosaic(W, H, extrinsic=np.ones((3, 3)))
+    m = P.Mosaic(W, H)
+    with pytest.raises(OrientrackError, match='camera is'):
+        m.add(np.zeros((10, 10, 3), np.uint8), [0, 0, 0, 1], CAM)
+    with pytest.raises(OrientrackError, match='uint8'):
+        m.add(np.zeros((120, 160, 3), np.float32), [0, 0, 0, 1], CAM)
+
+
+def test_cylindrical_canvas_keeps_the_horizon_straight():
+    m = P.Mosaic(W, H, projection='cylindrical', blend='overwrite')
+    frame = np.full((CAM.height, CAM.width, 3), 120, np.uint8)
+    m.add(frame, quat.from_euler([0, 0, 0.3]), CAM)
+    rows = np.nonzero(m.coverage().any(axis=1))[0]
+    assert rows.min() < H / 2 < rows.max()
+
+
+def test_orientation_buffer_slerps_and_refuses_gaps():
+    b = OrientationBuffer(span=1.0, max_gap=0.05)
+    q0 = quat.from_euler([0, 0, 0.0])
+    q1 = quat.from_euler([0, 0, 0.1])
+    assert b.at(1.0) == (None, 'empty')
+    b.add(1.00, q0)
+    b.add(1.02, q1)
+    q, why = b.at(1.005)
+    assert why == '' and quat.to_euler(q)[2] == pytest.approx(0.025)
+    assert b.at(1.03)[1] == 'not_yet'
+    assert b.at(0.99)[1] == 'too_old'
+    assert not b.add(1.01, q0)             # not newer
+    b.add(1.2, q0)
+    assert b.at(1.1)[1] == 'gap'
+    for k in range(200):
+        b.add(1.3 + 0.01 * k, q0)
+    assert b.oldest >= b.newest - 1.0      # bounded by span
