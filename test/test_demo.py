@@ -40,6 +40,6 @@ def test_one_process_gives_the_same_results(demo, tmp_path):
     single = run_demo(str(tmp_path / 'single'), duration=8.0, rate=1.0, seed=2,
                       single_process=True, log=lambda *a: None)
     a, b = demo['evaluation'].ukf, single['evaluation'].ukf
-    assert abs(a.total - b.total) < 0.2 and abs(a.inclination - b.inclination) < 0.1
-    assert abs(single['estimates'] - demo['estimates']) <= 2
-    assert abs(single['coverage'] - demo['coverage']) < 0.02
+    assert abs(a.total - b.total) < 0.2 and abs(a.inclination - b.inclination) < 0.1, (a, b)
+    assert abs(single['estimates'] - demo['estimates']) <= 2, single['text']
+    assert abs(single['coverage'] - demo['coverage']) < 0.02, single['text']

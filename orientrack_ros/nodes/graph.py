@@ -10,6 +10,7 @@ for the replay's ``bag`` parameter and ``--sim-time`` puts the consumers on
 import argparse
 import signal
 import sys
+import time
 
 from rclpy.parameter import Parameter
 
@@ -28,17 +29,19 @@ def main(args=None):
     ap = argparse.ArgumentParser(prog='orientrack_graph', description=__doc__.splitlines()[0])
     ap.add_argument('--bag', help='bag to replay (the replay parameter bag)')
     ap.add_argument('--sim-time', action='store_true', help='consumers use /clock')
+    ap.add_argument('--linger', type=float, default=2.0,
+                    help='seconds to keep the consumers running after the replay ends, so '
+                    'they finish their queues and publish their last outputs (default 2)')
     a = ap.parse_args(own)
     rclpy.init(args=[argv[0]] + ros_args)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     sim = [Parameter('use_sim_time', value=True)] if a.sim_time else []
     nodes = []
     code = 0
-    done = {'finished': False}
+    done = {'deadline': None}
 
-    def finished(node):
-        done['finished'] = True
-        rclpy.try_shutdown()
+    def finished(node):   # called from the playback thread: only set a deadline
+        done['deadline'] = time.monotonic() + a.linger
 
     try:
         nodes.append(UkfNode(parameter_overrides=sim))
@@ -48,8 +51,8 @@ def main(args=None):
         ex = SingleThreadedExecutor()
         for n in nodes:
             ex.add_node(n)
-        while rclpy.ok():
-            ex.spin_once(timeout_sec=0.25)   # returns to Python: SIGTERM handled
+        while rclpy.ok() and (done['deadline'] is None or time.monotonic() < done['deadline']):
+            ex.spin_once(timeout_sec=0.1)   # returns to Python: SIGTERM handled
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as e:
