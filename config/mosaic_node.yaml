@@ -18,6 +18,8 @@ mosaic_node:
     fx: 0.0
     # intrinsic fy, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]
     fy: 0.0
+    # fraction of each measured heading residual applied [0.0, 1.0]
+    heading_gain: 0.5
     # canvas height, px [8, 16384] (read-only)
     height: 1024
     # horizontal field of view when neither camera_info nor fx/fy is available, deg [1.0, 179.0]
@@ -26,6 +28,8 @@ mosaic_node:
     image_depth: 5
     # QoS reliability of camera/image_raw: best_effort (sensor data) or reliable (read-only)
     image_reliability: 'best_effort'
+    # largest heading correction per frame, rad [0.0, 0.1]
+    max_heading_step: 0.005
     # orientations further apart than this (s) are not interpolated between [0.0001, 10.0] (read-only)
     max_interp_gap: 0.1
     # frames waiting at most; more are dropped (oldest first) [1, 1000]
@@ -38,6 +42,8 @@ mosaic_node:
     projection: 'equirectangular'
     # panorama publication rate, Hz [0.01, 100.0] (read-only)
     publish_rate: 1.0
+    # register each frame against the canvas and track a heading correction (hides the heading drift an IMU without magnetometer has) (read-only)
+    refine_heading: true
     # clear the canvas too when time jumps back (bag loop)
     reset_canvas_on_time_jump: true
     # save the panorama when the node stops

@@ -283,6 +283,8 @@ def demo_report(r, single_process, rate):
               f'| stitching time per frame p50 / p99 | {m.get("paint_ms_p50", "?")} / '
               f'{m.get("paint_ms_p99", "?")} ms |',
               f'| panorama coverage | {100 * r.get("coverage", 0):.1f} % of the sphere |',
+              f'| frames registered / final heading correction | '
+              f'{m.get("frames_registered", "?")} / {m.get("heading_correction_deg", "?")} deg |',
               f'| wall time (graph / whole demo) | {r["wall_s"]:.1f} / {r["total_s"]:.1f} s |',
               '']
     return '\n'.join(lines) + '\n'

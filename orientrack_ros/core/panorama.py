@@ -249,6 +249,49 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
     return n
 
 
+@njit(cache=True, nogil=True, parallel=True)
+def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, out, wout,
+            mode, acc, wsum, wta, canvas):
+    """Grey values over a rows x cols patch of the footprint: the frame's (``out``,
+    ``wout`` = 1 where the frame sees the pixel) and the canvas's (``canvas``, NaN where
+    unpainted)."""
+    h, w = frame.shape[0], frame.shape[1]
+    for ir in prange(rows.shape[0]):
+        r = rows[ir]
+        se, ce = sin_el[r], cos_el[r]
+        for ic in range(cols.shape[0]):
+            c = cols[ic]
+            out[ir, ic] = 0.0
+            wout[ir, ic] = 0.0
+            ws = wsum[r, c]
+            if ws <= 0.0:
+                canvas[ir, ic] = np.nan
+            elif mode == 2:
+                canvas[ir, ic] = (wta[r, c, 0] + wta[r, c, 1] + wta[r, c, 2]) / 3.0
+            elif mode == 1:
+                canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (3.0 * ws)
+            else:
+                canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / 3.0
+            dx, dy, dz = ce * cos_az[c], ce * sin_az[c], se
+            z = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
+            if z <= 1e-9:
+                continue
+            px = fx * (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz) / z + cx
+            py = fy * (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz) / z + cy
+            if px < 0.0 or py < 0.0 or px > w - 1.0 or py > h - 1.0:
+                continue
+            x0 = min(int(px), w - 2)
+            y0 = min(int(py), h - 2)
+            ax = px - x0
+            ay = py - y0
+            v = 0.0
+            for k in range(3):
+                v += ((1 - ay) * ((1 - ax) * frame[y0, x0, k] + ax * frame[y0, x0 + 1, k])
+                      + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
+            out[ir, ic] = v / 3.0
+            wout[ir, ic] = 1.0
+
+
 class Mosaic:
     """An incremental panorama: :meth:`add` frames with their orientation, :meth:`render`.
 
@@ -259,11 +302,16 @@ class Mosaic:
         pixel is most central: hides seams without ghosting).
     :param extrinsic: R_body_optical (3x3); default: camera looks along body +x.
     :param smooth_sigma: Gaussian smoothing of the rendered panorama, px (0: none).
+    :param refine_heading: register each frame against the canvas before painting it and
+        track a heading correction (the one angle an IMU without magnetometer cannot
+        observe); ``heading_gain`` is the fraction of each measured residual applied,
+        ``max_heading_step`` (rad) caps it per frame.
     """
 
     def __init__(self, width=2048, height=1024, projection='equirectangular',
-                 blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=6.0,
-                 feather_edge=0.25):
+                 blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=4.0,
+                 feather_edge=0.25, refine_heading=False, heading_gain=0.5,
+                 max_heading_step=0.005):
         if blend not in BLENDS:
             raise OrientrackError(f'blend must be one of {BLENDS!r}, got {blend!r}')
         if not (16 <= width <= 32768 and 8 <= height <= 16384):
@@ -279,6 +327,9 @@ class Mosaic:
         self.smooth_sigma = float(smooth_sigma)
         self.band_sigma = float(band_sigma)
         self.feather_edge = float(feather_edge)
+        self.refine_heading = bool(refine_heading)
+        self.heading_gain = float(heading_gain)
+        self.max_heading_step = float(max_heading_step)
         az, el = canvas_angles(self.width, self.height, projection)
         self._sin_az, self._cos_az = np.sin(az), np.cos(az)
         self._sin_el, self._cos_el = np.sin(el), np.cos(el)
@@ -296,6 +347,8 @@ class Mosaic:
             self.wta = np.zeros((1, 1, 3), np.float32)
             self.best = np.zeros((1, 1), np.float32)
         self.frames = 0
+        self.heading_correction = 0.0   #: rad, world yaw added to every orientation
+        self.registered = 0             #: frames whose heading residual was measured
 
     def footprint(self, q, cam):
         """Canvas rows and columns (index arrays) that a frame can paint."""
@@ -349,6 +402,11 @@ class Mosaic:
         if frame.shape[:2] != (cam.height, cam.width):
             raise OrientrackError(f'frame is {frame.shape[1]}x{frame.shape[0]} but the camera '
                                   f'is {cam.width}x{cam.height}')
+        if self.refine_heading and self.frames > 0:
+            self._refine(frame, q, cam)
+        if self.heading_correction != 0.0:
+            hc = 0.5 * self.heading_correction
+            q = quat.multiply(np.array([0.0, 0.0, math.sin(hc), math.cos(hc)]), q)
         rows, cols = self.footprint(q, cam)
         m = camera_matrix(q, self.extrinsic)
         edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
@@ -358,6 +416,59 @@ class Mosaic:
         self.frames += 1
         return n
 
+    def _refine(self, frame, q, cam, iterations=3):
+        """Measure the heading residual of a frame against the canvas (Lucas-Kanade on
+        the overlap, half resolution) and update :attr:`heading_correction`."""
+        import cv2
+        hc = 0.5 * self.heading_correction
+        qc = quat.multiply(np.array([0.0, 0.0, math.sin(hc), math.cos(hc)]), q)
+        rows, cols = self.footprint(qc, cam)
+        rows, cols = rows[::2], cols[::2]
+        if rows.shape[0] < 16 or cols.shape[0] < 16:
+            return
+        patch = np.empty((rows.shape[0], cols.shape[0]), np.float32)
+        seen = np.empty_like(patch)
+        canvas = np.empty_like(patch)
+        _sample(frame, camera_matrix(qc, self.extrinsic), float(cam.fx), float(cam.fy),
+                float(cam.cx), float(cam.cy), rows, cols, self._sin_el, self._cos_el,
+                self._sin_az, self._cos_az, patch, seen, self.mode, self.acc, self.wsum,
+                self.wta, canvas)
+        cov = np.isfinite(canvas)
+        canvas[~cov] = 0.0
+        mask = (seen > 0) & cov
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        if mask.sum() < max(800, 0.25 * (seen > 0).sum()):
+            return                       # too little overlap to measure anything
+        patch = cv2.blur(patch, (3, 3))
+        canvas = cv2.blur(canvas, (3, 3))
+        # inverse-compositional form: the gradient (and the normal matrix) of the frame
+        # patch are computed once; each iteration only re-warps the canvas
+        gy, gx = np.gradient(patch)
+        gx, gy = gx[mask], gy[mask]
+        a = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]], dtype=float)
+        if np.linalg.cond(a) > 1e4 or a[0, 0] < 1e-3 * mask.sum():
+            return                       # no texture to register on
+        a_inv = np.linalg.inv(a)
+        t = patch[mask]
+        ys, xs = np.nonzero(mask)
+        xs, ys = xs.astype(np.float32), ys.astype(np.float32)
+        d = np.zeros(2)
+        for _ in range(iterations):
+            warped = cv2.remap(canvas, (xs + np.float32(d[0]))[None, :],
+                               (ys + np.float32(d[1]))[None, :], cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)[0]
+            it = t - warped
+            d += a_inv @ np.array([gx @ it, gy @ it])
+            if np.abs(d).max() > 6:      # not a small residual: do not trust it
+                return
+        # patch columns are every 2nd canvas column: du in canvas px = 2 d_x; the content
+        # sits d further right in the canvas, i.e. at a smaller azimuth
+        dpsi = -2.0 * d[0] * 2.0 * math.pi / self.width
+        step = float(np.clip(self.heading_gain * dpsi, -self.max_heading_step,
+                             self.max_heading_step))
+        self.heading_correction += step
+        self.registered += 1
+
     def coverage(self):
         """(H, W) bool: painted pixels."""
         return self.wsum > 0
@@ -365,23 +476,83 @@ class Mosaic:
     def render(self):
         """Return the panorama (H, W, 3) uint8 (black where unpainted) and its coverage."""
         import cv2
-        cov = self.coverage()
-        if self.mode == 0:
-            img = self.acc.copy()
-        else:
-            img = self.acc / np.maximum(self.wsum, 1e-12)[..., None]
+        cov = self.wsum > 0
         if self.mode == 2:
             # two bands: the feathered low-pass plus the high-pass of the sharp mosaic;
             # low-passes normalised by the coverage so unpainted pixels do not leak in
-            s = self.band_sigma
-            cf = cov.astype(np.float32)
-            norm = np.maximum(cv2.GaussianBlur(cf, (0, 0), s), 1e-6)[..., None]
-            low_f = cv2.GaussianBlur(img * cf[..., None], (0, 0), s) / norm
-            low_s = cv2.GaussianBlur(self.wta * cf[..., None], (0, 0), s) / norm
-            img = low_f + (self.wta - low_s)
+            # two 4-channel stacks: OpenCV's pyramid has a fast path for 4 channels
+            fe = np.empty((self.height, self.width, 4), np.float32)
+            sh = np.empty((self.height, self.width, 4), np.float32)
+            _stack_bands(self.acc, self.wsum, self.wta, fe, sh)
+            low_fe = _lowpass(fe, self.band_sigma)
+            low_sh = _lowpass(sh, self.band_sigma)
+            out = np.empty((self.height, self.width, 3), np.uint8)
+            _compose_two_band(low_fe, low_sh, self.wta, cov, out)
+        else:
+            out = np.empty((self.height, self.width, 3), np.uint8)
+            _compose(self.acc, self.wsum, self.mode, out)
         if self.smooth_sigma > 0:
             cf = cov.astype(np.float32)
             norm = np.maximum(cv2.GaussianBlur(cf, (0, 0), self.smooth_sigma), 1e-6)[..., None]
-            img = cv2.GaussianBlur(img * cf[..., None], (0, 0), self.smooth_sigma) / norm
-        img[~cov] = 0
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8), cov
+            img = cv2.GaussianBlur(out.astype(np.float32) * cf[..., None], (0, 0),
+                                   self.smooth_sigma) / norm
+            out = np.where(cov[..., None], np.clip(img + 0.5, 0, 255), 0).astype(np.uint8)
+        return out, cov
+
+
+def _lowpass(img, sigma):
+    """Wide Gaussian-like low-pass: Gaussian pyramid down to ~sigma, then back up."""
+    import cv2
+    levels = max(1, int(round(math.log2(max(sigma, 2.0)))))
+    sizes = []
+    x = img
+    for _ in range(levels):
+        sizes.append((x.shape[1], x.shape[0]))
+        x = cv2.pyrDown(x)
+    for size in reversed(sizes):
+        x = cv2.pyrUp(x, dstsize=size)
+    return x
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _stack_bands(acc, wsum, wta, fe, sh):
+    """Channels to low-pass: feather sums + weights (fe), sharp mosaic + cover (sh)."""
+    for r in prange(acc.shape[0]):
+        for c in range(acc.shape[1]):
+            cv = 1.0 if wsum[r, c] > 0 else 0.0
+            for k in range(3):
+                fe[r, c, k] = acc[r, c, k]
+                sh[r, c, k] = wta[r, c, k] * cv
+            fe[r, c, 3] = wsum[r, c]
+            sh[r, c, 3] = cv
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _compose(acc, wsum, mode, out):
+    """uint8 panorama of the overwrite (mode 0) or feather (mode 1) sums."""
+    for r in prange(acc.shape[0]):
+        for c in range(acc.shape[1]):
+            ws = wsum[r, c]
+            for k in range(3):
+                if ws <= 0.0:
+                    out[r, c, k] = 0
+                else:
+                    v = acc[r, c, k] if mode == 0 else acc[r, c, k] / ws
+                    out[r, c, k] = min(255.0, max(0.0, v + 0.5))
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _compose_two_band(low_fe, low_sh, wta, cov, out):
+    """uint8 panorama: low band of the feathered mosaic + high band of the sharp one."""
+    for r in prange(wta.shape[0]):
+        for c in range(wta.shape[1]):
+            if not cov[r, c]:
+                out[r, c, 0] = 0
+                out[r, c, 1] = 0
+                out[r, c, 2] = 0
+                continue
+            lw = 1.0 / max(low_fe[r, c, 3], 1e-12)
+            n = 1.0 / max(low_sh[r, c, 3], 1e-6)
+            for k in range(3):
+                v = low_fe[r, c, k] * lw + wta[r, c, k] - low_sh[r, c, k] * n
+                out[r, c, k] = min(255.0, max(0.0, v + 0.5))

@@ -2,6 +2,7 @@
 
 import collections
 import os
+import threading
 import time
 
 import numpy as np
@@ -38,6 +39,19 @@ def save_panorama(path, rgb, coverage):
     os.replace(tmp, path)
 
 
+def warm_up(mosaic):
+    """Compile every kernel the mosaic uses (paint, register, render) on a tiny canvas,
+    so the first frames are not stalled by numba."""
+    for blend in BLENDS:
+        m = Mosaic(64, 32, mosaic.projection, blend, mosaic.extrinsic,
+                   refine_heading=mosaic.refine_heading)
+        cam = Camera.from_hfov(32, 24, 60.0)
+        frame = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
+        for yaw in (0.0, 0.01):
+            m.add(frame, [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], cam)
+        m.render()
+
+
 class MosaicNode(Node):
     """Panorama from ``camera/image_raw`` placed with ``orientation`` (slerped at each stamp).
 
@@ -58,6 +72,13 @@ class MosaicNode(Node):
         self.blend = declare(self, 'blend', 'two_band', f'blending: {", ".join(BLENDS)}')
         self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
                               'px (0: none)', 0.0, 50.0)
+        refine = declare(self, 'refine_heading', True, 'register each frame against the '
+                         'canvas and track a heading correction (hides the heading drift '
+                         'an IMU without magnetometer has)', read_only=True)
+        h_gain = declare(self, 'heading_gain', 0.5, 'fraction of each measured heading '
+                         'residual applied', 0.0, 1.0)
+        h_step = declare(self, 'max_heading_step', 0.005, 'largest heading correction per '
+                         'frame, rad', 0.0, 0.1)
         self.source = declare(self, 'orientation_source', 'orientation',
                               "'orientation' (QuaternionStamped on orientation) or 'imu' "
                               '(sensor_msgs/Imu on imu/data)', read_only=True)
@@ -106,7 +127,8 @@ class MosaicNode(Node):
         try:
             extrinsic = np.asarray(ext, dtype=float).reshape(3, 3)
             self.mosaic = Mosaic(p['width'], p['height'], p['projection'], self.blend,
-                                 extrinsic, self.smooth)
+                                 extrinsic, self.smooth, refine_heading=refine,
+                                 heading_gain=h_gain, max_heading_step=h_step)
         except (OrientrackError, ValueError) as e:
             raise SystemExit(f'bad mosaic parameters: {e}') from None
         self.buffer = OrientationBuffer(span, max_gap=gap)
@@ -128,9 +150,15 @@ class MosaicNode(Node):
         self._last_stamp_msg = None
         self._last_orient_wall = None
         self._rate_imgs = collections.deque(maxlen=200)
-        self.mosaic.add(np.zeros((8, 8, 3), np.uint8), [0, 0, 0, 1],
-                        Camera.from_hfov(8, 8, 60.0))    # compile the kernel now
-        self.mosaic.reset()
+        self.published = 0
+        self._render_request = threading.Event()
+        self._stop_render = False
+        self._render_thread = threading.Thread(target=self._render_loop, name='render',
+                                               daemon=True)
+        self._render_thread.start()
+        t0 = time.perf_counter()
+        warm_up(self.mosaic)
+        self.get_logger().info(f'mosaic kernels ready in {time.perf_counter() - t0:.2f} s')
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._apply)
         latched = qos.LATCHED
@@ -155,6 +183,7 @@ class MosaicNode(Node):
         steady_timer(self, diag_period, self._publish_diagnostics)
         steady_timer(self, 0.05, self._expire_pending)
         log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
+                             'refine_heading', 'heading_gain', 'max_heading_step',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
                              'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
@@ -177,8 +206,14 @@ class MosaicNode(Node):
                 self.blend = p.value
                 m = self.mosaic
                 self.mosaic = Mosaic(m.width, m.height, m.projection, p.value, m.extrinsic,
-                                     self.smooth)
+                                     self.smooth, refine_heading=m.refine_heading,
+                                     heading_gain=m.heading_gain,
+                                     max_heading_step=m.max_heading_step)
                 self.get_logger().info(f'blend set to {p.value}: canvas cleared')
+            elif p.name == 'heading_gain':
+                self.mosaic.heading_gain = p.value
+            elif p.name == 'max_heading_step':
+                self.mosaic.max_heading_step = p.value
             elif p.name == 'smooth_sigma':
                 self.smooth = self.mosaic.smooth_sigma = p.value
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
@@ -345,15 +380,30 @@ class MosaicNode(Node):
 
     # outputs --------------------------------------------------------------------
     def _publish(self):
-        if not self._dirty:
-            return
-        self._dirty = False
-        img, cov = self.mosaic.render()
-        stamp = self._last_stamp_msg or self.get_clock().now().to_msg()
-        self.pub.publish(conv.make_image(stamp, self.world_frame, img))
-        self.pub_cov.publish(conv.make_image(stamp, self.world_frame,
-                                             np.where(cov, 255, 0).astype(np.uint8)))
-        self._last_render = (img, cov)
+        """Timer: hand the render to the worker thread (never blocks the executor)."""
+        if self._dirty and not self._render_request.is_set():
+            self._dirty = False
+            self._render_request.set()
+
+    def _render_loop(self):
+        """Worker: render and publish the panorama. The kernels release the GIL, so
+        orientation and frames keep arriving meanwhile."""
+        while True:
+            self._render_request.wait()
+            if self._stop_render:
+                return
+            try:
+                img, cov = self.mosaic.render()
+                stamp = self._last_stamp_msg or self.get_clock().now().to_msg()
+                self.pub.publish(conv.make_image(stamp, self.world_frame, img))
+                self.pub_cov.publish(conv.make_image(stamp, self.world_frame,
+                                                     np.where(cov, 255, 0).astype(np.uint8)))
+                self.published += 1
+            except Exception as e:  # context gone at shutdown, or a bug: say so, go on
+                if not self._stop_render:
+                    self.get_logger().error(f'panorama render failed: {e}')
+            finally:
+                self._render_request.clear()
 
     def save(self, path=None):
         """Save the current panorama; return the path."""
@@ -391,6 +441,7 @@ class MosaicNode(Node):
         values = {
             'frames_received': self.frames_in,
             'frames_painted': self.frames_painted,
+            'panoramas_published': self.published,
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
             'missing_input_frames': self.missing_frames,
@@ -404,6 +455,8 @@ class MosaicNode(Node):
             'paint_ms_p99': f'{p99:.3f}',
             'paint_ms_max': f'{pmax:.3f}',
             'blend': self.blend,
+            'heading_correction_deg': f'{np.degrees(self.mosaic.heading_correction):.3f}',
+            'frames_registered': self.mosaic.registered,
         }
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -413,7 +466,10 @@ class MosaicNode(Node):
         self.pub_diag.publish(arr)
 
     def on_shutdown(self):
-        """Save the panorama if configured."""
+        """Stop the render worker; save the panorama if configured."""
+        self._stop_render = True
+        self._render_request.set()
+        self._render_thread.join(5.0)
         if self.save_on_shutdown:
             try:
                 path = self.save()

@@ -15,8 +15,9 @@ def sensor_input(reliability='best_effort', depth=5):
                                    else ReliabilityPolicy.RELIABLE))
 
 
-#: our processed outputs: reliable, keep last 10
-OUTPUT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+#: our processed outputs: reliable, keep last 100 (0.1 s at 1 kHz: room for a subscriber
+#: that stalls briefly, e.g. while rendering a panorama, before samples are overwritten)
+OUTPUT = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 
 #: environmental models (the panorama): latched for late joiners
@@ -24,7 +25,8 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
 
 #: replayed driver data when the bag records no QoS: reliable depth 10
-REPLAY_DEFAULT = OUTPUT
+REPLAY_DEFAULT = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                            durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 
 #: /clock, as rclcpp's ClockQoS and what rclpy's TimeSource subscribes with
 CLOCK = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
