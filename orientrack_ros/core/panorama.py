@@ -252,9 +252,11 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
 @njit(cache=True, nogil=True, parallel=True)
 def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, out, wout,
             mode, acc, wsum, wta, canvas):
-    """Grey values over a rows x cols patch of the footprint: the frame's (``out``,
-    ``wout`` = 1 where the frame sees the pixel) and the canvas's (``canvas``, NaN where
-    unpainted)."""
+    """Grey values over a rows x cols patch of the footprint.
+
+    The frame's in ``out`` (``wout`` = 1 where the frame sees the pixel) and the canvas's
+    in ``canvas`` (NaN where unpainted).
+    """
     h, w = frame.shape[0], frame.shape[1]
     for ir in prange(rows.shape[0]):
         r = rows[ir]
@@ -417,8 +419,11 @@ class Mosaic:
         return n
 
     def _refine(self, frame, q, cam, iterations=3):
-        """Measure the heading residual of a frame against the canvas (Lucas-Kanade on
-        the overlap, half resolution) and update :attr:`heading_correction`."""
+        """Measure the heading residual of a frame against the canvas; update the correction.
+
+        Lucas-Kanade (inverse compositional, translation) on the overlap at half
+        resolution; the column shift is a heading error.
+        """
         import cv2
         hc = 0.5 * self.heading_correction
         qc = quat.multiply(np.array([0.0, 0.0, math.sin(hc), math.cos(hc)]), q)

@@ -40,8 +40,10 @@ def save_panorama(path, rgb, coverage):
 
 
 def warm_up(mosaic):
-    """Compile every kernel the mosaic uses (paint, register, render) on a tiny canvas,
-    so the first frames are not stalled by numba."""
+    """Compile every kernel the mosaic uses (paint, register, render) on a tiny canvas.
+
+    Then the first frames are not stalled by numba.
+    """
     for blend in BLENDS:
         m = Mosaic(64, 32, mosaic.projection, blend, mosaic.extrinsic,
                    refine_heading=mosaic.refine_heading)
@@ -386,8 +388,10 @@ class MosaicNode(Node):
             self._render_request.set()
 
     def _render_loop(self):
-        """Worker: render and publish the panorama. The kernels release the GIL, so
-        orientation and frames keep arriving meanwhile."""
+        """Worker: render and publish the panorama.
+
+        The kernels release the GIL, so orientation and frames keep arriving meanwhile.
+        """
         while True:
             self._render_request.wait()
             if self._stop_render:
