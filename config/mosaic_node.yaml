@@ -26,8 +26,8 @@ mosaic_node:
     hfov_deg: 60.0
     # QoS depth of camera/image_raw [1, 1000] (read-only)
     image_depth: 5
-    # QoS reliability of camera/image_raw: best_effort (sensor data) or reliable (read-only)
-    image_reliability: 'best_effort'
+    # QoS reliability of camera/image_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort or reliable (read-only)
+    image_reliability: 'auto'
     # largest heading correction per frame, rad [0.0, 0.1]
     max_heading_step: 0.005
     # orientations further apart than this (s) are not interpolated between [0.0001, 10.0] (read-only)

@@ -38,10 +38,10 @@ ukf_node:
     init_tilt_std: 0.05
     # initial yaw std, rad [1e-06, 3.2]
     init_yaw_std: 0.01
-    # QoS depth of imu/data_raw [1, 10000] (read-only)
-    input_depth: 5
-    # QoS reliability of imu/data_raw: best_effort (REP-2003 sensor data) or reliable (read-only)
-    input_reliability: 'best_effort'
+    # QoS depth of imu/data_raw (50 ms at 1 kHz) [1, 10000] (read-only)
+    input_depth: 50
+    # QoS reliability of imu/data_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort (REP-2003 sensor data) or reliable (read-only)
+    input_reliability: 'auto'
     # |a| above this (m/s^2) is absurd: dropped [1.0, 10000.0]
     max_accel: 160.0
     # larger stamp steps are clamped to this, s [0.0001, 10.0]

@@ -60,10 +60,30 @@ class LatencyStats:
         return [float(np.percentile(self._buf[:n], p)) * 1e3 for p in ps]
 
 
+def make_executor(context=None):
+    """Make the executor nodes spin in.
+
+    rclpy's EventsExecutor (C++ event queue) when present and not disabled with
+    ``ORIENTRACK_EXECUTOR=single``: it handles each message as it comes, where the
+    SingleThreadedExecutor takes one message per subscription per wait cycle and falls
+    behind a 200 Hz stream when a wait cycle is slow.
+    """
+    import os
+
+    from rclpy.executors import SingleThreadedExecutor
+    if os.environ.get('ORIENTRACK_EXECUTOR', 'events') == 'events':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except ImportError:  # older rclpy
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
 def run_node(node_cls, args=None):
     """Init rclpy, spin one node, shut down cleanly on SIGINT/SIGTERM; return exit code."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     try:
         rclpy.init(args=args if args is not None else sys.argv)
     except Exception as e:  # RCLError for unparsable --ros-args: one line, no traceback
@@ -79,7 +99,7 @@ def run_node(node_cls, args=None):
         node = node_cls()
         # spin with a timeout: a Python signal handler (SIGTERM) runs only when the
         # main thread is back in Python, so never block in the wait forever
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.25)
@@ -110,3 +130,50 @@ def steady_timer(node, period, callback):
     """
     from rclpy.clock import Clock, ClockType
     return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
+class AdaptiveSubscription:
+    """A subscription whose reliability follows the publishers ('auto') or is fixed.
+
+    With 'auto' it starts best effort, which accepts any publisher (REP-2003), and
+    switches to reliable once every publisher on the topic offers reliable: large
+    messages (images) and kHz streams then stop being lost in transport. If a
+    best-effort publisher joins, it switches back. 'reliable' and 'best_effort' fix it.
+    """
+
+    MODES = ('auto', 'reliable', 'best_effort')
+
+    def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=1.0):
+        from . import qos
+        if mode not in self.MODES:
+            raise SystemExit(f'reliability must be one of {self.MODES}, got {mode!r}')
+        self._node, self._type, self._topic, self._cb = node, msg_type, topic, callback
+        self._depth, self.mode = depth, mode
+        self._qos = qos
+        self.current = 'best_effort' if mode == 'auto' else mode
+        self.sub = node.create_subscription(msg_type, topic, callback,
+                                            qos.sensor_input(self.current, depth))
+        self.topic_name = self.sub.topic_name
+        if mode == 'auto':
+            self._timer = steady_timer(node, period, self._check)
+
+    def describe(self):
+        """Describe the current QoS for logs."""
+        return (f'{self._qos.describe(self._qos.sensor_input(self.current, self._depth))}'
+                f'{", auto" if self.mode == "auto" else ""}')
+
+    def _check(self):
+        from rclpy.qos import ReliabilityPolicy
+        infos = self._node.get_publishers_info_by_topic(self.topic_name)
+        if not infos:
+            return
+        want = ('reliable' if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                                  for i in infos) else 'best_effort')
+        if want != self.current:
+            self._node.destroy_subscription(self.sub)
+            self.current = want
+            self.sub = self._node.create_subscription(
+                self._type, self._topic, self._cb, self._qos.sensor_input(want, self._depth))
+            self._node.get_logger().info(
+                f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
+                f'subscription now {self.describe()}')

@@ -17,7 +17,7 @@ from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
 from ..core.sync import OrientationBuffer
 from . import conversions as conv
 from . import qos
-from .common import DropCounter, LatencyStats, run_node, steady_timer
+from .common import AdaptiveSubscription, DropCounter, LatencyStats, run_node, steady_timer
 from .params import declare, log_effective, result
 
 
@@ -113,16 +113,13 @@ class MosaicNode(Node):
                                  '(.png with alpha = coverage, or .jpg); empty: panorama.png')
         self.save_on_shutdown = declare(self, 'save_on_shutdown', False,
                                         'save the panorama when the node stops')
-        img_rel = declare(self, 'image_reliability', 'best_effort', 'QoS reliability of '
-                          'camera/image_raw: best_effort (sensor data) or reliable',
-                          read_only=True)
+        img_rel = declare(self, 'image_reliability', 'auto', 'QoS reliability of '
+                          'camera/image_raw: auto (best effort until every publisher offers '
+                          'reliable, then reliable), best_effort or reliable', read_only=True)
         img_depth = declare(self, 'image_depth', 5, 'QoS depth of camera/image_raw', 1, 1000,
                             read_only=True)
         diag_period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics, s',
                               0.05, 3600.0, read_only=True)
-        if img_rel not in ('best_effort', 'reliable'):
-            raise SystemExit(f"image_reliability must be 'best_effort' or 'reliable', got "
-                             f'{img_rel!r}')
         if self.source not in ('orientation', 'imu'):
             raise SystemExit(f"orientation_source must be 'orientation' or 'imu', got "
                              f'{self.source!r}')
@@ -137,6 +134,8 @@ class MosaicNode(Node):
         self.pending = collections.deque()
         self.drops = DropCounter(self.get_logger())
         self.paint_time = LatencyStats(5000)
+        self.image_cb_time = LatencyStats(5000)
+        self.orient_cb_time = LatencyStats(5000)
         self.frames_in = 0
         self.frames_painted = 0
         self.orient_in = 0
@@ -167,16 +166,15 @@ class MosaicNode(Node):
         self.pub = self.create_publisher(Image, 'panorama', latched)
         self.pub_cov = self.create_publisher(Image, 'panorama/coverage', latched)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
-        in_orient = qos.sensor_input('reliable', 200)
+        in_orient = qos.sensor_input('best_effort', 200)
         if self.source == 'imu':
             self.sub_q = self.create_subscription(Imu, 'imu/data', self._on_orientation,
                                                   in_orient)
         else:
             self.sub_q = self.create_subscription(QuaternionStamped, 'orientation',
                                                   self._on_orientation, in_orient)
-        img_qos = qos.sensor_input(img_rel, img_depth)
-        self.sub_img = self.create_subscription(Image, 'camera/image_raw', self._on_image,
-                                                img_qos)
+        self.sub_img = AdaptiveSubscription(self, Image, 'camera/image_raw', self._on_image,
+                                            img_depth, img_rel)
         self.sub_info = self.create_subscription(CameraInfo, 'camera/camera_info',
                                                  self._on_info, qos.sensor_input('reliable', 5))
         self.create_service(Trigger, '~/save', self._srv_save)
@@ -191,7 +189,7 @@ class MosaicNode(Node):
                              'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
                              'save_on_shutdown', 'image_reliability', 'image_depth'])
         self.get_logger().info(
-            f'subscribed {self.sub_img.topic_name} ({qos.describe(img_qos)}), '
+            f'subscribed {self.sub_img.topic_name} ({self.sub_img.describe()}), '
             f'{self.sub_q.topic_name}, {self.sub_info.topic_name}; publishing '
             f'{self.pub.topic_name} ({qos.describe(latched)})')
 
@@ -247,6 +245,11 @@ class MosaicNode(Node):
         self.get_logger().warning(f'mosaic reset ({why}){"" if canvas else "; canvas kept"}')
 
     def _on_orientation(self, msg):
+        t0 = time.perf_counter()
+        self._handle_orientation(msg)
+        self.orient_cb_time.add(time.perf_counter() - t0)
+
+    def _handle_orientation(self, msg):
         self.orient_in += 1
         q = conv.quaternion_of(msg)
         t = conv.stamp_to_sec(msg.header.stamp)
@@ -301,6 +304,11 @@ class MosaicNode(Node):
         return cam
 
     def _on_image(self, msg):
+        t0 = time.perf_counter()
+        self._handle_image(msg)
+        self.image_cb_time.add(time.perf_counter() - t0)
+
+    def _handle_image(self, msg):
         self.frames_in += 1
         self._rate_imgs.append(time.monotonic())
         try:
@@ -333,7 +341,8 @@ class MosaicNode(Node):
         if len(self.pending) >= self.max_pending:
             self.pending.popleft()
             self.drops.drop('queue_full', f'more than {self.max_pending} frames waiting for '
-                            f'orientation')
+                            f'orientation (newest frame {t:.3f} s, newest orientation '
+                            f'{self.buffer.newest} s)')
         self.pending.append((t + self.time_offset, rgb, time.monotonic()))
         self._process_pending()
 
@@ -458,6 +467,10 @@ class MosaicNode(Node):
             'paint_ms_p50': f'{p50:.3f}',
             'paint_ms_p99': f'{p99:.3f}',
             'paint_ms_max': f'{pmax:.3f}',
+            'image_callback_ms_p50_p99': '{:.3f} / {:.3f}'.format(
+                *self.image_cb_time.percentiles((50, 99))),
+            'orientation_callback_ms_p50_p99': '{:.3f} / {:.3f}'.format(
+                *self.orient_cb_time.percentiles((50, 99))),
             'blend': self.blend,
             'heading_correction_deg': f'{np.degrees(self.mosaic.heading_correction):.3f}',
             'frames_registered': self.mosaic.registered,

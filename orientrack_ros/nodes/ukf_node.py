@@ -16,7 +16,7 @@ from ..core.errors import OrientrackError
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
-from .common import DropCounter, LatencyStats, run_node, steady_timer
+from .common import AdaptiveSubscription, DropCounter, LatencyStats, run_node, steady_timer
 from .params import declare, log_effective, result
 
 #: UKF parameters: description, range
@@ -84,15 +84,12 @@ class UkfNode(Node):
                                  '|a| below this (m/s^2) is a zero vector: dropped', 0.0, 100.0)
         self.max_gyro = declare(self, 'max_gyro', 70.0,
                                 '|gyro| above this (rad/s) is absurd: dropped', 1.0, 1e4)
-        reliability = declare(self, 'input_reliability', 'best_effort',
-                              'QoS reliability of imu/data_raw: best_effort (REP-2003 '
-                              'sensor data) or reliable', read_only=True)
-        depth = declare(self, 'input_depth', 5, 'QoS depth of imu/data_raw', 1, 10000,
-                        read_only=True)
-        if reliability not in ('best_effort', 'reliable'):
-            raise SystemExit(f"input_reliability must be 'best_effort' or 'reliable', got "
-                             f'{reliability!r}')
-        in_qos = qos.sensor_input(reliability, depth)
+        reliability = declare(self, 'input_reliability', 'auto',
+                              'QoS reliability of imu/data_raw: auto (best effort until every '
+                              'publisher offers reliable, then reliable), best_effort '
+                              '(REP-2003 sensor data) or reliable', read_only=True)
+        depth = declare(self, 'input_depth', 50, 'QoS depth of imu/data_raw (50 ms at 1 kHz)',
+                        1, 10000, read_only=True)
         diag_period = declare(self, 'diagnostics_period', 1.0,
                               'period of /diagnostics, s', 0.05, 3600.0, read_only=True)
         self._params = self._read_ukf_params()
@@ -119,14 +116,15 @@ class UkfNode(Node):
         self.pub_rpy = (self.create_publisher(Vector3Stamped, 'rpy', qos.OUTPUT)
                         if self.publish_rpy else None)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
-        self.sub = self.create_subscription(Imu, 'imu/data_raw', self._on_imu, in_qos)
+        self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
+                                        reliability)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
             'min_accel', 'max_gyro', 'input_reliability', 'input_depth', 'diagnostics_period'])
         self.get_logger().info(
-            f'subscribed {self.sub.topic_name} ({qos.describe(in_qos)}); publishing '
+            f'subscribed {self.sub.topic_name} ({self.sub.describe()}); publishing '
             f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)})')
 
     # parameters -----------------------------------------------------------------
