@@ -28,6 +28,8 @@ mosaic_node:
     image_depth: 5
     # QoS reliability of camera/image_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort or reliable (read-only)
     image_reliability: 'auto'
+    # frames waiting for the painter at most; more are dropped (oldest first): a slow mosaic sheds frames instead of lagging [1, 1000]
+    max_backlog: 3
     # largest heading correction per frame, rad [0.0, 0.1]
     max_heading_step: 0.005
     # orientations further apart than this (s) are not interpolated between [0.0001, 10.0] (read-only)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import QuaternionStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosutil import NodeProcess, Spinner, diagnostics_values, imu_msg, stamp_of
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
@@ -14,6 +15,9 @@ from std_srvs.srv import Trigger
 from orientrack_ros.core import quaternion as quat
 from orientrack_ros.core.metrics import orientation_errors
 from orientrack_ros.io.synth import SynthConfig, imu_samples
+
+
+DEEP = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @pytest.fixture
@@ -26,8 +30,9 @@ def graph(tmp_path):
     peer = Spinner()
     g = {
         'node': node, 'peer': peer,
-        'imu': peer.collect(Imu, 'imu/data'),
-        'q': peer.collect(QuaternionStamped, 'orientation'),
+        # deep readers: the test process must not be the one that loses samples
+        'imu': peer.collect(Imu, 'imu/data', DEEP),
+        'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
         'diag': peer.collect(DiagnosticArray, '/diagnostics'),
         'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000),
     }

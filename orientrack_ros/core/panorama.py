@@ -456,12 +456,15 @@ class Mosaic:
         a_inv = np.linalg.inv(a)
         t = patch[mask]
         ys, xs = np.nonzero(mask)
-        xs, ys = xs.astype(np.float32), ys.astype(np.float32)
+        n = xs.shape[0]
+        width = 4096    # remap maps must stay under 32767 columns: fold the point list
+        pad = (-n) % width
+        xs = np.concatenate([xs, np.zeros(pad, xs.dtype)]).astype(np.float32).reshape(-1, width)
+        ys = np.concatenate([ys, np.zeros(pad, ys.dtype)]).astype(np.float32).reshape(-1, width)
         d = np.zeros(2)
         for _ in range(iterations):
-            warped = cv2.remap(canvas, (xs + np.float32(d[0]))[None, :],
-                               (ys + np.float32(d[1]))[None, :], cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_REPLICATE)[0]
+            warped = cv2.remap(canvas, xs + np.float32(d[0]), ys + np.float32(d[1]),
+                               cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()[:n]
             it = t - warped
             d += a_inv @ np.array([gx @ it, gy @ it])
             if np.abs(d).max() > 6:      # not a small residual: do not trust it

@@ -102,7 +102,12 @@ def run_node(node_cls, args=None):
         executor = make_executor()
         executor.add_node(node)
         while rclpy.ok():
-            executor.spin_once(timeout_sec=0.25)
+            try:
+                executor.spin_once(timeout_sec=0.25)
+            except Exception:
+                if rclpy.ok():
+                    raise
+                break   # a callback raced the shutdown (publisher's context is gone)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as e:
@@ -177,3 +182,22 @@ class AdaptiveSubscription:
             self._node.get_logger().info(
                 f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
                 f'subscription now {self.describe()}')
+
+
+def on_time_jump_back(node, threshold, callback):
+    """Call ``callback(seconds)`` when the node's ROS clock jumps back past ``threshold``.
+
+    That is a looping bag on ``use_sim_time``. Returns the handle to keep. Only ROS
+    time can jump; with the system clock this never fires. The callback runs in the
+    executor (the /clock subscription) and must be quick.
+    """
+    from rclpy.clock import JumpThreshold
+    from rclpy.duration import Duration
+
+    def post(jump):
+        dt = jump.delta.nanoseconds * 1e-9
+        if dt < 0:
+            callback(-dt)
+    return node.get_clock().create_jump_callback(
+        JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-int(threshold * 1e9)),
+                      on_clock_change=False), post_callback=post)

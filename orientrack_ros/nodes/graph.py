@@ -18,7 +18,9 @@ from rclpy.parameter import Parameter
 def main(args=None):
     """Entry point of ``orientrack_graph``."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
+
+    from .common import make_executor
 
     from .bag_replay import BagReplay
     from .mosaic_node import MosaicNode
@@ -48,11 +50,16 @@ def main(args=None):
         nodes.append(MosaicNode(parameter_overrides=sim))
         nodes.append(BagReplay(on_finished=finished, parameter_overrides=(
             [Parameter('bag', value=a.bag)] if a.bag else [])))
-        ex = SingleThreadedExecutor()
+        ex = make_executor()
         for n in nodes:
             ex.add_node(n)
         while rclpy.ok() and (done['deadline'] is None or time.monotonic() < done['deadline']):
-            ex.spin_once(timeout_sec=0.1)   # returns to Python: SIGTERM handled
+            try:
+                ex.spin_once(timeout_sec=0.1)   # returns to Python: SIGTERM handled
+            except Exception:
+                if rclpy.ok():
+                    raise
+                break   # a callback raced the shutdown
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as e:

@@ -17,7 +17,8 @@ from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
 from ..core.sync import OrientationBuffer
 from . import conversions as conv
 from . import qos
-from .common import AdaptiveSubscription, DropCounter, LatencyStats, run_node, steady_timer
+from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_jump_back,
+                     run_node, steady_timer)
 from .params import declare, log_effective, result
 
 
@@ -99,6 +100,9 @@ class MosaicNode(Node):
                                 'orientation, s (wall time)', 0.0, 60.0)
         self.max_pending = declare(self, 'max_pending', 10, 'frames waiting at most; more '
                                    'are dropped (oldest first)', 1, 1000)
+        self.max_backlog = declare(self, 'max_backlog', 3, 'frames waiting for the painter '
+                                   'at most; more are dropped (oldest first): a slow mosaic '
+                                   'sheds frames instead of lagging', 1, 1000)
         span = declare(self, 'buffer_length', 10.0, 'orientation history kept, s', 0.1, 3600.0,
                        read_only=True)
         gap = declare(self, 'max_interp_gap', 0.1, 'orientations further apart than this (s) '
@@ -131,7 +135,11 @@ class MosaicNode(Node):
         except (OrientrackError, ValueError) as e:
             raise SystemExit(f'bad mosaic parameters: {e}') from None
         self.buffer = OrientationBuffer(span, max_gap=gap)
-        self.pending = collections.deque()
+        self.pending = collections.deque()   # frames waiting for their orientation
+        self.ready = collections.deque()     # frames with orientation, waiting for the painter
+        self._lock = threading.RLock()
+        self._work = threading.Condition(self._lock)
+        self._paint_lock = threading.Lock()
         self.drops = DropCounter(self.get_logger())
         self.paint_time = LatencyStats(5000)
         self.image_cb_time = LatencyStats(5000)
@@ -145,7 +153,7 @@ class MosaicNode(Node):
         self._cam_info = None
         self._cam = None
         self._last_img_stamp = None
-        self._img_period = None
+        self._img_dts = collections.deque(maxlen=100)
         self._last_size = None
         self._dirty = False
         self._last_stamp_msg = None
@@ -157,6 +165,9 @@ class MosaicNode(Node):
         self._render_thread = threading.Thread(target=self._render_loop, name='render',
                                                daemon=True)
         self._render_thread.start()
+        self._paint_thread = threading.Thread(target=self._paint_loop, name='paint',
+                                              daemon=True)
+        self._paint_thread.start()
         t0 = time.perf_counter()
         warm_up(self.mosaic)
         self.get_logger().info(f'mosaic kernels ready in {time.perf_counter() - t0:.2f} s')
@@ -179,6 +190,8 @@ class MosaicNode(Node):
                                                  self._on_info, qos.sensor_input('reliable', 5))
         self.create_service(Trigger, '~/save', self._srv_save)
         self.create_service(Trigger, '~/reset', self._srv_reset)
+        self._jump_handle = on_time_jump_back(self, self.jump_back, self._on_clock_jump)
+        self._clock_jump = None
         steady_timer(self, 1.0 / rate, self._publish)
         steady_timer(self, diag_period, self._publish_diagnostics)
         steady_timer(self, 0.05, self._expire_pending)
@@ -186,6 +199,7 @@ class MosaicNode(Node):
                              'refine_heading', 'heading_gain', 'max_heading_step',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
+                             'max_backlog',
                              'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
                              'save_on_shutdown', 'image_reliability', 'image_depth'])
         self.get_logger().info(
@@ -218,13 +232,13 @@ class MosaicNode(Node):
                 self.smooth = self.mosaic.smooth_sigma = p.value
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
                             'time_jump_threshold', 'reset_canvas_on_time_jump', 'save_path',
-                            'save_on_shutdown', 'max_pending'):
+                            'save_on_shutdown', 'max_pending', 'max_backlog'):
                 attr = {'time_offset': 'time_offset', 'max_wait': 'max_wait',
                         'hfov_deg': 'hfov', 'use_camera_info': 'use_info',
                         'time_jump_threshold': 'jump_back',
                         'reset_canvas_on_time_jump': 'reset_on_jump',
                         'save_path': 'save_path', 'save_on_shutdown': 'save_on_shutdown',
-                        'max_pending': 'max_pending'}[p.name]
+                        'max_pending': 'max_pending', 'max_backlog': 'max_backlog'}[p.name]
                 setattr(self, attr, p.value)
                 self._cam = None
             elif p.name in ('fx', 'fy', 'cx', 'cy'):
@@ -233,18 +247,32 @@ class MosaicNode(Node):
 
     # inputs ---------------------------------------------------------------------
     def _reset(self, why, canvas=True):
-        self.buffer.clear()
-        for _ in range(len(self.pending)):
-            self.drops.drop('reset', 'frame pending at a reset')
-        self.pending.clear()
-        self._last_img_stamp = None
+        with self._lock:
+            self.buffer.clear()
+            for _ in range(len(self.pending) + len(self.ready)):
+                self.drops.drop('reset', 'frame pending at a reset')
+            self.pending.clear()
+            self.ready.clear()
+            self._last_img_stamp = None
         if canvas:
-            self.mosaic.reset()
+            with self._paint_lock:
+                self.mosaic.reset()
             self._dirty = True
         self.resets += 1
         self.get_logger().warning(f'mosaic reset ({why}){"" if canvas else "; canvas kept"}')
 
+    def _on_clock_jump(self, seconds):
+        self._clock_jump = seconds
+
+    def _check_clock_jump(self):
+        if self._clock_jump is not None:
+            jump, self._clock_jump = self._clock_jump, None
+            if len(self.buffer) or self.pending or self.frames_painted:
+                self._reset(f'ROS time jumped back by {jump:.3f} s (/clock: bag loop?)',
+                            canvas=self.reset_on_jump)
+
     def _on_orientation(self, msg):
+        self._check_clock_jump()
         t0 = time.perf_counter()
         self._handle_orientation(msg)
         self.orient_cb_time.add(time.perf_counter() - t0)
@@ -272,7 +300,8 @@ class MosaicNode(Node):
             self.get_logger().info(f'orientation stream resumed after {t - newest:.2f} s')
         self.world_frame = msg.header.frame_id or self.world_frame
         self._last_orient_wall = time.monotonic()
-        self.buffer.add(t, q / n)
+        with self._lock:
+            self.buffer.add(t, q / n)
         if self.pending:
             self._process_pending()
 
@@ -304,6 +333,7 @@ class MosaicNode(Node):
         return cam
 
     def _on_image(self, msg):
+        self._check_clock_jump()
         t0 = time.perf_counter()
         self._handle_image(msg)
         self.image_cb_time.add(time.perf_counter() - t0)
@@ -338,41 +368,73 @@ class MosaicNode(Node):
                 self._track_frame_gaps(dt)
         self._last_img_stamp = t
         self._last_stamp_msg = msg.header.stamp
+        with self._lock:
+            self._enqueue(t, rgb)
+        self._process_pending()
+
+    def _enqueue(self, t, rgb):
         if len(self.pending) >= self.max_pending:
             self.pending.popleft()
             self.drops.drop('queue_full', f'more than {self.max_pending} frames waiting for '
                             f'orientation (newest frame {t:.3f} s, newest orientation '
                             f'{self.buffer.newest} s)')
         self.pending.append((t + self.time_offset, rgb, time.monotonic()))
-        self._process_pending()
 
     def _track_frame_gaps(self, dt):
-        nom = self._img_period
-        if nom is not None and dt > 1.9 * nom:
+        """Infer frames lost before the node (transport, driver) from stamp gaps.
+
+        The period is the smallest recent stamp step: losses only ever lengthen steps,
+        so a slow consumer that loses most frames still knows the camera's rate.
+        """
+        self._img_dts.append(dt)
+        nom = min(self._img_dts)
+        if dt > 1.9 * nom:
             self.missing_frames += int(round(dt / nom)) - 1
-        else:
-            self._img_period = dt if nom is None else nom + 0.05 * (dt - nom)
 
     def _process_pending(self):
-        while self.pending:
-            t, rgb, _arrived = self.pending[0]
-            q, why = self.buffer.at(t)
-            if q is None and why in ('not_yet', 'empty'):
-                return    # wait (up to max_wait, see _expire_pending)
-            self.pending.popleft()
-            if q is None:
-                self.drops.drop(f'orientation_{why}', f'no orientation for the frame at '
-                                f'{t:.3f} s ({why})')
-                continue
-            self._paint(rgb, q)
+        """Move frames whose orientation is known to the painter's queue (executor)."""
+        with self._lock:
+            while self.pending:
+                t, rgb, _arrived = self.pending[0]
+                q, why = self.buffer.at(t)
+                if q is None and why in ('not_yet', 'empty'):
+                    return    # wait (up to max_wait, see _expire_pending)
+                self.pending.popleft()
+                if q is None:
+                    self.drops.drop(f'orientation_{why}', f'no orientation for the frame at '
+                                    f'{t:.3f} s ({why})')
+                    continue
+                if len(self.ready) >= self.max_backlog:
+                    self.ready.popleft()
+                    self.drops.drop('painter_busy', f'painting cannot keep up: more than '
+                                    f'{self.max_backlog} frames waiting to be painted')
+                self.ready.append((rgb, q))
+                self._work.notify()
 
     def _expire_pending(self):
         now = time.monotonic()
-        while self.pending and now - self.pending[0][2] > self.max_wait:
-            t = self.pending.popleft()[0]
-            why = 'no_orientation' if len(self.buffer) == 0 else 'orientation_late'
-            self.drops.drop(why, f'frame at {t:.3f} s waited {self.max_wait:g} s '
-                            f'(newest orientation {self.buffer.newest})')
+        with self._lock:
+            while self.pending and now - self.pending[0][2] > self.max_wait:
+                t = self.pending.popleft()[0]
+                why = 'no_orientation' if len(self.buffer) == 0 else 'orientation_late'
+                self.drops.drop(why, f'frame at {t:.3f} s waited {self.max_wait:g} s '
+                                f'(newest orientation {self.buffer.newest})')
+
+    def _paint_loop(self):
+        """Worker: paint ready frames.
+
+        The kernels release the GIL, so the executor keeps taking messages meanwhile and
+        every frame that cannot be painted is counted.
+        """
+        while True:
+            with self._work:
+                while not self.ready and not self._stop_render:
+                    self._work.wait(0.5)
+                if self._stop_render:
+                    return
+                rgb, q = self.ready.popleft()
+            with self._paint_lock:
+                self._paint(rgb, q)
 
     def _paint(self, rgb, q):
         try:
@@ -384,7 +446,11 @@ class MosaicNode(Node):
             self.drops.drop('bad_intrinsics', str(e))
             return
         t0 = time.perf_counter()
-        self.mosaic.add(rgb, q, cam)
+        try:
+            self.mosaic.add(rgb, q, cam)
+        except Exception as e:   # a frame must never end the node: count it, go on
+            self.drops.drop('paint_error', f'{type(e).__name__}: {e}')
+            return
         self.paint_time.add(time.perf_counter() - t0)
         self.frames_painted += 1
         self._dirty = True
@@ -458,7 +524,10 @@ class MosaicNode(Node):
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
             'missing_input_frames': self.missing_frames,
+            'newest_frame_stamp': (f'{self._last_img_stamp:.6f}' if self._last_img_stamp
+                                   is not None else 'none'),
             'pending': len(self.pending),
+            'backlog': len(self.ready),
             'image_rate_hz': f'{rate:.1f}',
             'orientations_received': self.orient_in,
             'orientation_buffer': len(self.buffer),
@@ -486,7 +555,10 @@ class MosaicNode(Node):
         """Stop the render worker; save the panorama if configured."""
         self._stop_render = True
         self._render_request.set()
+        with self._work:
+            self._work.notify_all()
         self._render_thread.join(5.0)
+        self._paint_thread.join(5.0)
         if self.save_on_shutdown:
             try:
                 path = self.save()

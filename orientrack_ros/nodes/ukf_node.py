@@ -16,7 +16,8 @@ from ..core.errors import OrientrackError
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
-from .common import AdaptiveSubscription, DropCounter, LatencyStats, run_node, steady_timer
+from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_jump_back,
+                     run_node, steady_timer)
 from .params import declare, log_effective, result
 
 #: UKF parameters: description, range
@@ -119,6 +120,8 @@ class UkfNode(Node):
         self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
                                         reliability)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
+        self._clock_jump = None   # set by the clock jump callback, handled before the next sample
+        self._jump_handle = on_time_jump_back(self, self.jump_back, self._on_clock_jump)
         self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
@@ -185,6 +188,9 @@ class UkfNode(Node):
         response.message = 'filter reset; re-initialising from the next samples'
         return response
 
+    def _on_clock_jump(self, seconds):
+        self._clock_jump = seconds
+
     def _on_imu(self, msg):
         t_in = time.perf_counter()
         self.received += 1
@@ -196,6 +202,10 @@ class UkfNode(Node):
         self.latency.add(time.perf_counter() - t_in)
 
     def _handle(self, msg):
+        if self._clock_jump is not None:
+            jump, self._clock_jump = self._clock_jump, None
+            if self.filter.initialised or self._buffer:
+                self._reset(f'ROS time jumped back by {jump:.3f} s (/clock: bag loop?)')
         absent = conv.imu_fields_marked_absent(msg)
         if absent:
             self.drops.drop('field_not_provided', f'{absent} has covariance[0] = -1')

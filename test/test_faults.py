@@ -1,0 +1,241 @@
+"""Faults across processes: fuzzed input, a killed filter, bag loops, slow consumers, signals."""
+
+import signal
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import QuaternionStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosutil import NodeProcess, Spinner, diagnostics_values, imu_msg
+from sensor_msgs.msg import Image, Imu
+
+from orientrack_ros.io import importers
+from orientrack_ros.io.synth import SynthConfig
+
+RELIABLE = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@pytest.fixture
+def peer():
+    p = Spinner()
+    yield p
+    p.close()
+
+
+def diag(msgs, name):
+    return diagnostics_values(msgs, name)
+
+
+def test_ukf_node_survives_thousands_of_malformed_messages(tmp_path, peer):
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable', '-p',
+                                    'input_depth:=5000'], log_dir=str(tmp_path))
+    out = peer.collect(QuaternionStamped, 'orientation', RELIABLE)
+    d = peer.collect(DiagnosticArray, '/diagnostics')
+    pub = peer.node.create_publisher(Imu, 'imu/data_raw', RELIABLE)
+    assert peer.wait_for_subscriber(pub) and peer.wait_for(lambda: d, 20), node.output()
+    rng = np.random.default_rng(7)
+    g0, a0 = np.zeros(3), np.array([0.0, 0.0, 9.81])
+    t = 5000.0
+    expected = {}
+    for k in range(400):                      # good input to initialise
+        t += 0.005
+        pub.publish(imu_msg(t, g0 + rng.normal(0, 0.003, 3), a0 + rng.normal(0, 0.03, 3)))
+    kinds = ['nan', 'inf', 'huge_gyro', 'huge_accel', 'zero_accel', 'cov_marker', 'zero_stamp',
+             'duplicate', 'backwards', 'frame', 'good']
+    reasons = {'nan': 'non_finite', 'inf': 'non_finite', 'huge_gyro': 'absurd_value',
+               'huge_accel': 'absurd_value', 'zero_accel': 'zero_accel',
+               'cov_marker': 'field_not_provided', 'zero_stamp': 'zero_stamp',
+               'duplicate': 'duplicate_stamp', 'backwards': 'stamp_backwards'}
+    last_ok = t
+    for k in range(3000):
+        kind = kinds[rng.integers(len(kinds))]
+        g, a = g0 + rng.normal(0, 0.003, 3), a0 + rng.normal(0, 0.03, 3)
+        t += 0.005
+        if k == 1500:
+            t += 3 * 3600.0           # the driver's clock jumps ahead by hours
+        stamp = t
+        if kind == 'nan':
+            g[rng.integers(3)] = np.nan
+        elif kind == 'inf':
+            a[rng.integers(3)] = -np.inf
+        elif kind == 'huge_gyro':
+            g[rng.integers(3)] = 1e6
+        elif kind == 'huge_accel':
+            a[rng.integers(3)] = -1e5
+        elif kind == 'zero_accel':
+            a[:] = 0.0
+        elif kind == 'zero_stamp':
+            stamp = 0.0
+        elif kind == 'duplicate':
+            stamp = last_ok
+        elif kind == 'backwards':
+            stamp = last_ok - rng.uniform(0.0001, 0.004)
+        m = imu_msg(stamp, g, a, frame_id='imu_link' if kind != 'frame' else 'other_link')
+        if kind == 'cov_marker':
+            m.linear_acceleration_covariance[0] = -1.0
+        pub.publish(m)
+        if kind in reasons:
+            expected[reasons[kind]] = expected.get(reasons[kind], 0) + 1
+        else:
+            last_ok = stamp
+        if k % 200 == 0:
+            time.sleep(0.01)
+    n_before = len(out)
+    for k in range(400):                      # good input again (1 s to re-initialise)
+        t += 0.005
+        pub.publish(imu_msg(t, g0, a0))
+        time.sleep(0.001)
+    assert peer.wait_for(lambda: len(out) >= n_before + 200, 10), node.output()[-3000:]
+    assert 'gap of 10800' in node.output()        # the jump ahead re-initialised the filter
+    assert node.alive()
+    q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                  for m in out[-200:]])
+    assert np.all(np.isfinite(q)) and np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+    tilt = np.degrees(2 * np.arcsin(np.linalg.norm(q[:, :2], axis=1)))
+    assert tilt.max() < 2.0                   # still level: no bad sample got through
+    want = sum(expected.values())
+    v = peer.wait_for(lambda: diag(d, 'orientation filter') if diag(
+        d, 'orientation filter').get('dropped') == str(want) else None, 5)
+    got = diag(d, 'orientation filter')
+    assert v, ({k: w for k, w in got.items() if 'drop' in k or k == 'resets'}, expected)
+    for reason, n in expected.items():
+        assert v[f'drops.{reason}'] == str(n), (reason, v)
+    assert 'frame_id changed' in node.output()
+    assert node.stop() == 0
+
+
+def synth_bag(tmp_path, duration=8.0):
+    bag = tmp_path / 'bag'
+    importers.write_synth(bag, SynthConfig(duration=duration, still_time=1.5, seed=4,
+                                           camera_rate=15.0))
+    return str(bag)
+
+
+def start_consumers(tmp_path, sim=True, mosaic_args=()):
+    common = ['-p', 'diagnostics_period:=0.2'] + (['-p', 'use_sim_time:=true'] if sim else [])
+    ukf = NodeProcess('ukf_node', ['--ros-args', *common], log_dir=str(tmp_path))
+    mosaic = NodeProcess('mosaic_node', ['--ros-args', *common, '-p', 'width:=1024', '-p',
+                                         'height:=512', *mosaic_args], log_dir=str(tmp_path))
+    assert ukf.wait_for_output('subscribed', 60), ukf.output()
+    assert mosaic.wait_for_output('subscribed', 60), mosaic.output()
+    return ukf, mosaic
+
+
+def test_bag_loop_resets_every_node_and_they_say_so(tmp_path, peer):
+    bag = synth_bag(tmp_path, 4.0)
+    ukf, mosaic = start_consumers(tmp_path)
+    replay = NodeProcess('bag_replay', ['--ros-args', '-p', f'bag:={bag}', '-p', 'loop:=true',
+                                        '-p', "wait_for_subscribers:=['/imu/data_raw']"],
+                         log_dir=str(tmp_path))
+    q = peer.collect(QuaternionStamped, 'orientation', RELIABLE)
+    assert replay.wait_for_output('loop 2', 30), replay.output()
+    time.sleep(2.0)
+    for node in (ukf, mosaic):
+        assert 'jumped back' in node.output(), node.output()[-2000:]
+    stamps = np.array([m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in q])
+    assert np.sum(np.diff(stamps) < 0) >= 1       # orientation restarted with the bag
+    assert all(n.stop() == 0 for n in (replay, ukf, mosaic))
+
+
+def test_killed_filter_restarts_and_the_mosaic_resumes_within_a_second(tmp_path, peer):
+    bag = synth_bag(tmp_path, 24.0)
+    ukf, mosaic = start_consumers(tmp_path)
+    d = peer.collect(DiagnosticArray, '/diagnostics')
+    seen = []
+    peer.node.create_subscription(QuaternionStamped, 'orientation',
+                                  lambda m: seen.append(time.monotonic()), RELIABLE)
+    replay = NodeProcess('bag_replay', ['--ros-args', '-p', f'bag:={bag}', '-p',
+                                        "wait_for_subscribers:=['/imu/data_raw', "
+                                        "'/camera/image_raw']"], log_dir=str(tmp_path))
+    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) > 20, 30)
+    ukf.proc.send_signal(signal.SIGKILL)
+    ukf.proc.wait(5)
+    t_kill = time.monotonic()
+    time.sleep(1.0)
+    painted_dead = int(diag(d, 'panorama')['frames_painted'])
+    (tmp_path / 'second_ukf_node').mkdir()
+    ukf2 = NodeProcess('ukf_node', ['--ros-args', '-p', 'use_sim_time:=true'],
+                       log_dir=str(tmp_path / 'second_ukf_node'))
+    first = peer.wait_for(lambda: [s for s in seen if s > t_kill + 1.0], 30)
+    assert first, ukf2.output()
+    t_first = first[0]
+    resumed = peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0))
+                            > painted_dead + 2, 10)
+    assert resumed
+    t_resumed = time.monotonic()
+    assert t_resumed - t_first < 1.0 + 0.4, (t_resumed - t_first)   # + diagnostics period
+    out = mosaic.output()
+    assert 'jumped back' not in out                # no time travel
+    assert 'orientation stream resumed' in out
+    assert replay.proc.wait(40) == 0
+    assert all(n.stop() == 0 for n in (ukf2, mosaic))
+
+
+def test_slow_mosaic_drops_frames_instead_of_queueing(tmp_path, peer):
+    # a canvas this large makes every frame slow: the node must shed load, not queue it
+    mosaic = NodeProcess('mosaic_node', ['--ros-args', '-p', 'width:=8192', '-p',
+                                         'height:=4096', '-p', 'diagnostics_period:=0.5',
+                                         '-p', 'publish_rate:=0.2'], log_dir=str(tmp_path))
+    d = peer.collect(DiagnosticArray, '/diagnostics')
+    pq = peer.node.create_publisher(QuaternionStamped, 'orientation', RELIABLE)
+    pi = peer.node.create_publisher(Image, 'camera/image_raw', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    assert peer.wait_for_subscriber(pi, 60) and peer.wait_for_subscriber(pq), mosaic.output()
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8).tobytes()
+    sent = []
+    t0 = 7000.0
+    start = time.monotonic()
+    k = 0
+    while time.monotonic() - start < 6.0:
+        t = t0 + k * 0.005
+        q = QuaternionStamped()
+        q.header.stamp.sec, q.header.stamp.nanosec = int(t), int(round((t % 1) * 1e9))
+        yaw = 0.3 * t
+        q.quaternion.z, q.quaternion.w = np.sin(yaw / 2), np.cos(yaw / 2)
+        pq.publish(q)
+        if k % 7 == 0:    # ~30 frames/s
+            m = Image()
+            m.header.stamp = q.header.stamp
+            m.height, m.width, m.encoding, m.step = 480, 640, 'rgb8', 1920
+            m.data = frame
+            pi.publish(m)
+            sent.append(t)
+        k += 1
+        time.sleep(0.0045)
+    time.sleep(3.0)
+    v = diag(d, 'panorama')
+    assert mosaic.alive(), mosaic.output()[-2000:]
+    painted, received = int(v['frames_painted']), int(v['frames_received'])
+    lost = int(v['missing_input_frames'])
+    assert painted < 0.5 * len(sent)              # it could not keep up ...
+    assert int(v['pending']) <= 10                # ... and did not queue
+    # every frame up to the newest one it saw arrived or is counted as lost (losses
+    # upstream of the node are inferred from stamp gaps: allow a little slack)
+    upto = sum(1 for t in sent if t <= float(v['newest_frame_stamp']) + 1e-6)
+    assert received + lost >= 0.9 * upto, (received, lost, upto, len(sent), v)
+    assert int(v['dropped']) + painted <= received   # dropped frames are counted ...
+    assert received - painted - int(v['dropped']) <= 10 + 3   # ... pending or backlog
+    assert mosaic.stop() == 0
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_every_node_exits_zero_promptly(tmp_path, sig):
+    bag = synth_bag(tmp_path, 4.0)
+    nodes = [NodeProcess('ukf_node', [], log_dir=str(tmp_path)),
+             NodeProcess('mosaic_node', [], log_dir=str(tmp_path)),
+             NodeProcess('bag_replay', ['--ros-args', '-p', f'bag:={bag}', '-p',
+                                        'start_paused:=true'], log_dir=str(tmp_path)),
+             NodeProcess('recorder', ['--ros-args', '-p', f'output:={tmp_path / "rec"}'],
+                         log_dir=str(tmp_path))]
+    for n in nodes:
+        assert n.wait_for_output('parameters:', 60), n.output()
+    time.sleep(1.0)
+    for n in nodes:
+        t0 = time.monotonic()
+        code = n.stop(sig)
+        assert code == 0 and time.monotonic() - t0 < 3.0, (n.output()[-2000:], code)
+    assert (tmp_path / 'rec' / 'metadata.yaml').is_file()   # the recorder closed its bag
