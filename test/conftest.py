@@ -12,3 +12,15 @@ os.environ.setdefault('PYTHONUNBUFFERED', '1')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, 'test'))
 DATA = os.environ.get('ORIENTRACK_DATA', os.path.join(os.path.dirname(ROOT), 'shared', 'data'))
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _stop_leftover_nodes():
+    """A test that fails half-way must not leave its nodes running into the next one."""
+    yield
+    import rosutil
+    for proc in list(rosutil.RUNNING):
+        proc.stop(timeout=5.0)

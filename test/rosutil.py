@@ -24,6 +24,10 @@ def executable(name):
     return found
 
 
+#: every NodeProcess started and not yet stopped (conftest stops leftovers after a test)
+RUNNING = []
+
+
 class NodeProcess:
     """A node in its own process group; stopped with SIGINT, output kept in a file."""
 
@@ -34,6 +38,7 @@ class NodeProcess:
         self.proc = subprocess.Popen([executable(name), *args], stdout=self._log,
                                      stderr=subprocess.STDOUT, start_new_session=True,
                                      env=dict(os.environ))
+        RUNNING.append(self)
 
     def output(self):
         """All output so far."""
@@ -70,6 +75,8 @@ class NodeProcess:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait()
         self._log.close()
+        if self in RUNNING:
+            RUNNING.remove(self)
         return self.proc.returncode
 
 
