@@ -24,8 +24,9 @@ $(VENV)/.installed: $(VENV)/.deps $(SOURCES)
 
 install: $(VENV)/.installed
 
+# make demo DEMO_BAG=path/to/bag replays an imported recording instead of the synthetic one
 demo: install
-	$(VENV)/bin/orientrack demo --out out/demo
+	$(VENV)/bin/orientrack demo --out out/demo $(if $(DEMO_BAG),--bag $(DEMO_BAG))
 
 test: install
 	$(PY) -m pytest test -q -p no:cacheprovider
@@ -33,6 +34,7 @@ test: install
 bench: install
 	$(PY) benchmarks/accuracy.py
 	$(PY) benchmarks/speed.py
+	$(PY) benchmarks/mosaic_speed.py
 
 clean:
 	rm -rf $(VENV) build install log out *.egg-info

@@ -33,8 +33,8 @@ def views(scene, cam, n, seed=0):
     return out
 
 
-def time_ours(frames, cam, blend):
-    m = P.Mosaic(blend=blend)
+def time_ours(frames, cam, blend, refine=False):
+    m = P.Mosaic(blend=blend, refine_heading=refine)
     m.add(frames[0][1], frames[0][0], cam)   # compile
     m.reset()
     ts = []
@@ -78,14 +78,15 @@ def main(argv=None):
           f'{os.cpu_count()} cores\n')
     print('| method | median ms/frame | p90 ms | PSNR vs source (covered px) | coverage |')
     print('|---|---|---|---|---|')
-    for blend in P.BLENDS:
-        ts, m = time_ours(frames, cam, blend)
+    for blend, refine in [(b, False) for b in P.BLENDS] + [('two_band', True)]:
+        ts, m = time_ours(frames, cam, blend, refine)
         img, cov = m.render()
         err = img[cov].astype(float) - ref[cov].astype(float)
         psnr = 10 * np.log10(255.0 ** 2 / np.mean(err ** 2))
-        print(f'| orientrack {blend} | {np.median(ts) * 1e3:.2f} | '
+        name = blend + (' + refine_heading (node default)' if refine else '')
+        print(f'| orientrack {name} | {np.median(ts) * 1e3:.2f} | '
               f'{np.percentile(ts, 90) * 1e3:.2f} | {psnr:.1f} dB | {cov.mean():.2f} |')
-        if blend == 'two_band':
+        if blend == 'two_band' and refine:
             out = os.path.join(HERE, '..', 'out', 'bench')
             os.makedirs(out, exist_ok=True)
             cv2.imwrite(os.path.join(out, 'mosaic_examplepano.png'),

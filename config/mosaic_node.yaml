@@ -18,6 +18,8 @@ mosaic_node:
     fx: 0.0
     # intrinsic fy, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]
     fy: 0.0
+    # heading residuals smaller than this (canvas px) are treated as registration noise [0.0, 100.0]
+    heading_deadband: 0.0
     # fraction of each measured heading residual applied [0.0, 1.0]
     heading_gain: 0.5
     # canvas height, px [8, 16384] (read-only)
@@ -46,6 +48,8 @@ mosaic_node:
     publish_rate: 1.0
     # register each frame against the canvas and track a heading correction (hides the heading drift an IMU without magnetometer has) (read-only)
     refine_heading: true
+    # register only against canvas pixels painted this many frames ago or earlier [1, 100000] (read-only)
+    register_age: 15
     # clear the canvas too when time jumps back (bag loop)
     reset_canvas_on_time_jump: true
     # save the panorama when the node stops

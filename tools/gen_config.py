@@ -48,5 +48,38 @@ def main():
     rclpy.shutdown()
 
 
+
+
+def markdown(path):
+    """Parameter table (markdown) of one generated config file, for the README."""
+    import re
+    rows = ['| parameter | default | range | meaning |', '|---|---|---|---|']
+    lines = open(path).read().splitlines()
+    for i, line in enumerate(lines):
+        m = re.match(r'\s+# (.*)$', line)
+        if not m or i + 1 >= len(lines):
+            continue
+        nxt = lines[i + 1].strip().lstrip('# ')
+        if ':' not in nxt or nxt.startswith('ros__'):
+            continue
+        name, value = nxt.split(':', 1)
+        desc = m.group(1)
+        rng = ''
+        r = re.search(r' \[([-0-9.e+]+, [-0-9.e+]+)\]', desc)
+        if r:
+            rng = f'[{r.group(1)}]'
+            desc = desc.replace(r.group(0), '')
+        ro = ' (read-only)' in desc
+        desc = desc.replace(' (read-only)', '')
+        rows.append(f'| `{name}` | `{value.strip()}` | {rng}{" read-only" if ro else ""} | '
+                    f'{desc.replace("|", "/")} |')
+    return '\n'.join(rows)
+
+
 if __name__ == '__main__':
-    main()
+    if sys.argv[1:2] == ['--markdown']:
+        for node in sys.argv[2:]:
+            print(markdown(os.path.join(ROOT, 'config', f'{node}.yaml')))
+            print()
+    else:
+        main()

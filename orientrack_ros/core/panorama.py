@@ -199,7 +199,7 @@ def procedural_scene(width=2048, height=1024, seed=0):
 # per-frame kernel --------------------------------------------------------------------
 @njit(cache=True, nogil=True, parallel=True)
 def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
-           acc, wsum, wta, best, wgt_edge):
+           acc, wsum, wta, best, wgt_edge, age, fidx):
     """Inverse-map one frame into the canvas over rows x cols (the footprint).
 
     For each canvas pixel: world ray -> optical ray -> pixel; bilinear sample; weight =
@@ -246,12 +246,15 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
                 wsum[r, c] += wt
             if mode == 2 and wt > best[r, c]:
                 best[r, c] = wt
+                age[r, c] = fidx
+            elif mode != 2:
+                age[r, c] = fidx
     return n
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, out, wout,
-            mode, acc, wsum, wta, canvas):
+            mode, acc, wsum, wta, canvas, age, max_idx):
     """Grey values over a rows x cols patch of the footprint.
 
     The frame's in ``out`` (``wout`` = 1 where the frame sees the pixel) and the canvas's
@@ -266,7 +269,7 @@ def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az
             out[ir, ic] = 0.0
             wout[ir, ic] = 0.0
             ws = wsum[r, c]
-            if ws <= 0.0:
+            if ws <= 0.0 or age[r, c] > max_idx:   # unpainted, or painted too recently
                 canvas[ir, ic] = np.nan
             elif mode == 2:
                 canvas[ir, ic] = (wta[r, c, 0] + wta[r, c, 1] + wta[r, c, 2]) / 3.0
@@ -307,13 +310,15 @@ class Mosaic:
     :param refine_heading: register each frame against the canvas before painting it and
         track a heading correction (the one angle an IMU without magnetometer cannot
         observe); ``heading_gain`` is the fraction of each measured residual applied,
-        ``max_heading_step`` (rad) caps it per frame.
+        ``max_heading_step`` (rad) caps it per frame. Registration uses only canvas
+        pixels painted ``register_age`` frames ago or earlier: a chain of links to
+        frames just before would let the correction wander.
     """
 
     def __init__(self, width=2048, height=1024, projection='equirectangular',
                  blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=4.0,
                  feather_edge=0.25, refine_heading=False, heading_gain=0.5,
-                 max_heading_step=0.005):
+                 max_heading_step=0.005, heading_deadband=0.0, register_age=15):
         if blend not in BLENDS:
             raise OrientrackError(f'blend must be one of {BLENDS!r}, got {blend!r}')
         if not (16 <= width <= 32768 and 8 <= height <= 16384):
@@ -332,6 +337,8 @@ class Mosaic:
         self.refine_heading = bool(refine_heading)
         self.heading_gain = float(heading_gain)
         self.max_heading_step = float(max_heading_step)
+        self.heading_deadband = float(heading_deadband)
+        self.register_age = int(register_age)
         az, el = canvas_angles(self.width, self.height, projection)
         self._sin_az, self._cos_az = np.sin(az), np.cos(az)
         self._sin_el, self._cos_el = np.sin(el), np.cos(el)
@@ -348,6 +355,7 @@ class Mosaic:
         else:   # unused by the kernel in the other modes
             self.wta = np.zeros((1, 1, 3), np.float32)
             self.best = np.zeros((1, 1), np.float32)
+        self.age = np.zeros((h, w), np.int32)   #: frame index that last set each pixel
         self.frames = 0
         self.heading_correction = 0.0   #: rad, world yaw added to every orientation
         self.registered = 0             #: frames whose heading residual was measured
@@ -404,7 +412,7 @@ class Mosaic:
         if frame.shape[:2] != (cam.height, cam.width):
             raise OrientrackError(f'frame is {frame.shape[1]}x{frame.shape[0]} but the camera '
                                   f'is {cam.width}x{cam.height}')
-        if self.refine_heading and self.frames > 0:
+        if self.refine_heading and self.frames > self.register_age:
             self._refine(frame, q, cam)
         if self.heading_correction != 0.0:
             hc = 0.5 * self.heading_correction
@@ -414,7 +422,8 @@ class Mosaic:
         edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
         n = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
                    rows, cols, self._sin_el, self._cos_el, self._sin_az, self._cos_az,
-                   self.mode, self.acc, self.wsum, self.wta, self.best, edge)
+                   self.mode, self.acc, self.wsum, self.wta, self.best, edge, self.age,
+                   self.frames)
         self.frames += 1
         return n
 
@@ -437,7 +446,7 @@ class Mosaic:
         _sample(frame, camera_matrix(qc, self.extrinsic), float(cam.fx), float(cam.fy),
                 float(cam.cx), float(cam.cy), rows, cols, self._sin_el, self._cos_el,
                 self._sin_az, self._cos_az, patch, seen, self.mode, self.acc, self.wsum,
-                self.wta, canvas)
+                self.wta, canvas, self.age, self.frames - self.register_age)
         cov = np.isfinite(canvas)
         canvas[~cov] = 0.0
         mask = (seen > 0) & cov
@@ -471,11 +480,17 @@ class Mosaic:
                 return
         # patch columns are every 2nd canvas column: du in canvas px = 2 d_x; the content
         # sits d further right in the canvas, i.e. at a smaller azimuth
-        dpsi = -2.0 * d[0] * 2.0 * math.pi / self.width
+        du = 2.0 * d[0]
+        self.registered += 1
+        # dead band: residuals below heading_deadband canvas px are registration noise
+        # (bilinear sampling, seams); integrating them would make the heading wander
+        if abs(du) < self.heading_deadband:
+            return
+        du -= math.copysign(self.heading_deadband, du)
+        dpsi = -du * 2.0 * math.pi / self.width
         step = float(np.clip(self.heading_gain * dpsi, -self.max_heading_step,
                              self.max_heading_step))
         self.heading_correction += step
-        self.registered += 1
 
     def coverage(self):
         """(H, W) bool: painted pixels."""

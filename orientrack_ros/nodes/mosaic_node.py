@@ -82,6 +82,10 @@ class MosaicNode(Node):
                          'residual applied', 0.0, 1.0)
         h_step = declare(self, 'max_heading_step', 0.005, 'largest heading correction per '
                          'frame, rad', 0.0, 0.1)
+        h_dead = declare(self, 'heading_deadband', 0.0, 'heading residuals smaller than this '
+                         '(canvas px) are treated as registration noise', 0.0, 100.0)
+        h_age = declare(self, 'register_age', 15, 'register only against canvas pixels '
+                        'painted this many frames ago or earlier', 1, 100000, read_only=True)
         self.source = declare(self, 'orientation_source', 'orientation',
                               "'orientation' (QuaternionStamped on orientation) or 'imu' "
                               '(sensor_msgs/Imu on imu/data)', read_only=True)
@@ -131,7 +135,8 @@ class MosaicNode(Node):
             extrinsic = np.asarray(ext, dtype=float).reshape(3, 3)
             self.mosaic = Mosaic(p['width'], p['height'], p['projection'], self.blend,
                                  extrinsic, self.smooth, refine_heading=refine,
-                                 heading_gain=h_gain, max_heading_step=h_step)
+                                 heading_gain=h_gain, max_heading_step=h_step,
+                                 heading_deadband=h_dead, register_age=h_age)
         except (OrientrackError, ValueError) as e:
             raise SystemExit(f'bad mosaic parameters: {e}') from None
         self.buffer = OrientationBuffer(span, max_gap=gap)
@@ -197,6 +202,7 @@ class MosaicNode(Node):
         steady_timer(self, 0.05, self._expire_pending)
         log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
                              'refine_heading', 'heading_gain', 'max_heading_step',
+                             'heading_deadband', 'register_age',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
                              'max_backlog',
@@ -222,12 +228,16 @@ class MosaicNode(Node):
                 self.mosaic = Mosaic(m.width, m.height, m.projection, p.value, m.extrinsic,
                                      self.smooth, refine_heading=m.refine_heading,
                                      heading_gain=m.heading_gain,
-                                     max_heading_step=m.max_heading_step)
+                                     max_heading_step=m.max_heading_step,
+                                     heading_deadband=m.heading_deadband,
+                                     register_age=m.register_age)
                 self.get_logger().info(f'blend set to {p.value}: canvas cleared')
             elif p.name == 'heading_gain':
                 self.mosaic.heading_gain = p.value
             elif p.name == 'max_heading_step':
                 self.mosaic.max_heading_step = p.value
+            elif p.name == 'heading_deadband':
+                self.mosaic.heading_deadband = p.value
             elif p.name == 'smooth_sigma':
                 self.smooth = self.mosaic.smooth_sigma = p.value
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
