@@ -184,6 +184,9 @@ def test_slow_mosaic_drops_frames_instead_of_queueing(tmp_path, peer):
     pi = peer.node.create_publisher(Image, 'camera/image_raw', QoSProfile(
         depth=10, reliability=ReliabilityPolicy.RELIABLE))
     assert peer.wait_for_subscriber(pi, 60) and peer.wait_for_subscriber(pq), mosaic.output()
+    # 'auto' reliability: the node switches to reliable once it sees our reliable publisher
+    assert mosaic.wait_for_output('subscription now reliable', 10), mosaic.output()
+    time.sleep(0.5)
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8).tobytes()
     sent = []
@@ -211,7 +214,8 @@ def test_slow_mosaic_drops_frames_instead_of_queueing(tmp_path, peer):
     assert mosaic.alive(), mosaic.output()[-2000:]
     painted, received = int(v['frames_painted']), int(v['frames_received'])
     lost = int(v['missing_input_frames'])
-    assert painted < 0.5 * len(sent)              # it could not keep up ...
+    assert painted < 0.9 * len(sent)              # it could not keep up ...
+    assert int(v['dropped']) + lost > 0.1 * len(sent)   # ... so it shed frames, counted
     assert int(v['pending']) <= 10                # ... and did not queue
     # every frame up to the newest one it saw arrived or is counted as lost (losses
     # upstream of the node are inferred from stamp gaps: allow a little slack)

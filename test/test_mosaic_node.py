@@ -144,10 +144,11 @@ def test_bad_images_are_counted_by_reason_and_good_ones_still_work(mosaic):
     for m in bad:
         g['img'].publish(m)
     # other encodings, row padding and a size change are fine
-    g['img'].publish(img_msg(200.25, good, 'bgr8'))
-    g['img'].publish(img_msg(200.26, good, 'mono8', pad=32))
-    g['img'].publish(img_msg(200.27, good, 'bgra8', pad=4))
-    g['img'].publish(img_msg(200.28, cv2.resize(good, (80, 60)), 'rgba8'))
+    for m in (img_msg(200.25, good, 'bgr8'), img_msg(200.26, good, 'mono8', pad=32),
+              img_msg(200.27, good, 'bgra8', pad=4),
+              img_msg(200.28, cv2.resize(good, (80, 60)), 'rgba8')):
+        g['img'].publish(m)
+        time.sleep(0.1)   # a camera's pace: a burst would be shed as painter_busy
     d = g['peer'].wait_for(lambda: diag(g) if int(diag(g).get('frames_painted', 0)) >= 5
                            else None, 10)   # the first frame and the four good ones
     assert d, (diag(g), g['node'].output())

@@ -48,8 +48,6 @@ def main():
     rclpy.shutdown()
 
 
-
-
 def markdown(path):
     """Parameter table (markdown) of one generated config file, for the README."""
     import re

@@ -148,7 +148,7 @@ class AdaptiveSubscription:
 
     MODES = ('auto', 'reliable', 'best_effort')
 
-    def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=1.0):
+    def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25):
         from . import qos
         if mode not in self.MODES:
             raise SystemExit(f'reliability must be one of {self.MODES}, got {mode!r}')
