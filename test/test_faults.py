@@ -243,3 +243,88 @@ def test_every_node_exits_zero_promptly(tmp_path, sig):
         code = n.stop(sig)
         assert code == 0 and time.monotonic() - t0 < 3.0, (n.output()[-2000:], code)
     assert (tmp_path / 'rec' / 'metadata.yaml').is_file()   # the recorder closed its bag
+
+
+def test_mosaic_node_survives_a_thousand_malformed_images(tmp_path, peer):
+    node = NodeProcess('mosaic_node', ['--ros-args', '-p', 'width:=512', '-p', 'height:=256',
+                                       '-p', 'diagnostics_period:=0.2', '-p',
+                                       'image_reliability:=reliable', '-p', 'image_depth:=1000'],
+                       log_dir=str(tmp_path))
+    d = peer.collect(DiagnosticArray, '/diagnostics')
+    pq = peer.node.create_publisher(QuaternionStamped, 'orientation', RELIABLE)
+    pi = peer.node.create_publisher(Image, 'camera/image_raw', QoSProfile(
+        depth=2000, reliability=ReliabilityPolicy.RELIABLE))
+    assert peer.wait_for_subscriber(pi, 60) and peer.wait_for_subscriber(pq), node.output()
+    rng = np.random.default_rng(3)
+    good = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    expected = {}
+    t = 9000.0
+    kinds = ['encoding', 'step', 'short', 'long', 'zero', 'zero_stamp', 'older']
+    for k in range(1000):
+        kind = kinds[rng.integers(len(kinds))]
+        t += 0.01
+        m = Image()
+        m.header.stamp.sec, m.header.stamp.nanosec = int(t), int(round((t % 1) * 1e9))
+        m.height, m.width, m.encoding, m.step = 48, 64, 'rgb8', 192
+        data = good.tobytes()
+        if kind == 'encoding':
+            m.encoding = rng.choice(['yuv422', '16UC1', '', 'RGB8', 'bayer_rggb8'])
+            reason = 'unknown_encoding'
+        elif kind == 'step':
+            m.step = int(rng.integers(0, 192))
+            reason = 'bad_step'
+        elif kind == 'short':
+            data = data[:int(rng.integers(0, len(data)))]
+            reason = 'bad_data_size'
+        elif kind == 'long':
+            data = data + bytes(int(rng.integers(1, 100)))
+            reason = 'bad_data_size'
+        elif kind == 'zero':
+            m.height, m.width, m.step, data = 0, int(rng.integers(0, 64)), 0, b''
+            reason = 'zero_size'
+        elif kind == 'zero_stamp':
+            m.header.stamp.sec = m.header.stamp.nanosec = 0
+            reason = 'zero_stamp_image'
+        else:   # first a good frame at t, then one a little older
+            pi.publish(_image_at(t, good))
+            t2 = t - 0.004
+            m.header.stamp.sec, m.header.stamp.nanosec = int(t2), int(round((t2 % 1) * 1e9))
+            reason = 'image_not_newer'
+            expected['_good'] = expected.get('_good', 0) + 1
+        m.data = data
+        pi.publish(m)
+        expected[reason] = expected.get(reason, 0) + 1
+        if k % 100 == 0:
+            time.sleep(0.02)
+    good_frames = expected.pop('_good', 0)
+    want = sum(expected.values())
+    v = peer.wait_for(lambda: diag(d, 'panorama') if int(diag(d, 'panorama').get(
+        'frames_received', 0)) == want + good_frames else None, 20)
+    assert v, diag(d, 'panorama')
+    for reason, n in expected.items():
+        assert v[f'drops.{reason}'] == str(n), (reason, v)
+    assert node.alive()
+    # and it still works: orientation, then a good frame gets painted
+    for k in range(20):
+        tq = t + 0.01 * k
+        q = QuaternionStamped()
+        q.header.stamp.sec, q.header.stamp.nanosec = int(tq), int(round((tq % 1) * 1e9))
+        q.quaternion.w = 1.0
+        pq.publish(q)
+    pi.publish(_image_at(t + 0.1, good))
+    for k in range(20, 40):
+        tq = t + 0.01 * k
+        q = QuaternionStamped()
+        q.header.stamp.sec, q.header.stamp.nanosec = int(tq), int(round((tq % 1) * 1e9))
+        q.quaternion.w = 1.0
+        pq.publish(q)
+    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 10)
+    assert node.stop() == 0
+
+
+def _image_at(t, rgb):
+    m = Image()
+    m.header.stamp.sec, m.header.stamp.nanosec = int(t), int(round((t % 1) * 1e9))
+    m.height, m.width, m.encoding, m.step = rgb.shape[0], rgb.shape[1], 'rgb8', rgb.shape[1] * 3
+    m.data = rgb.tobytes()
+    return m

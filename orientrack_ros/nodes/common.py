@@ -83,6 +83,8 @@ def make_executor(context=None):
 def run_node(node_cls, args=None):
     """Init rclpy, spin one node, shut down cleanly on SIGINT/SIGTERM; return exit code."""
     import rclpy
+    from rclpy.exceptions import (InvalidParameterTypeException, ParameterException,
+                                  ParameterUninitializedException)
     from rclpy.executors import ExternalShutdownException
     try:
         rclpy.init(args=args if args is not None else sys.argv)
@@ -110,6 +112,12 @@ def run_node(node_cls, args=None):
                 break   # a callback raced the shutdown (publisher's context is gone)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except (ParameterException, ParameterUninitializedException,
+            InvalidParameterTypeException) as e:
+        # a bad --ros-args -p value: one clear line (rclpy says which and why)
+        name = getattr(node_cls, 'NODE_NAME', node_cls.__name__)
+        print(f'[ERROR] [{name}]: bad parameter: {e}', file=sys.stderr, flush=True)
+        code = 2
     except SystemExit as e:
         # a start-up error: one clear line, no traceback
         if isinstance(e.code, str):
