@@ -38,12 +38,12 @@ def cmd_evaluate(args):
     """Errors and plots of an estimate (recorded or computed here) against ground truth."""
     from .core import estimate_orientation
     from .evaluation import evaluate, read_streams
-    s = read_streams(args.bag)
+    s = read_streams(args.bag, progress=_progress_fn('evaluate'))
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
     est_t, est_q, source = s.est_t, s.est_q, f'{s.est_topic} recorded in the bag'
     if args.estimate:
-        e = read_streams(args.estimate)
+        e = read_streams(args.estimate, progress=_progress_fn('evaluate'))
         if e.est_t is None:
             raise OrientrackError(f'{args.estimate!r} has no /orientation or /imu/data')
         est_t, est_q, source = e.est_t, e.est_q, f'{e.est_topic} of {args.estimate}'

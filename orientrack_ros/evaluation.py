@@ -46,19 +46,19 @@ def read_streams(path, progress=None):
     s = Streams()
     with BagSource(path) as bag:
         if IMU_TOPIC in bag.topics:
-            msgs = bag.read_topic(IMU_TOPIC)
+            msgs = bag.read_topic(IMU_TOPIC, progress)
             s.imu_t = np.array([stamp_seconds(m) for _, m in msgs])
             s.gyro = np.array([[m.angular_velocity.x, m.angular_velocity.y,
                                 m.angular_velocity.z] for _, m in msgs])
             s.accel = np.array([[m.linear_acceleration.x, m.linear_acceleration.y,
                                  m.linear_acceleration.z] for _, m in msgs])
         if GT_TOPIC in bag.topics:
-            msgs = bag.read_topic(GT_TOPIC)
+            msgs = bag.read_topic(GT_TOPIC, progress)
             s.gt_t = np.array([stamp_seconds(m) for _, m in msgs])
             s.gt_q = np.array([_quat_of(m) for _, m in msgs])
         for topic in ESTIMATE_TOPICS:
             if topic in bag.topics:
-                msgs = bag.read_topic(topic)
+                msgs = bag.read_topic(topic, progress)
                 s.est_t = np.array([stamp_seconds(m) for _, m in msgs])
                 s.est_q = np.array([_quat_of(m) for _, m in msgs])
                 s.est_topic = topic

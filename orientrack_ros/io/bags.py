@@ -164,14 +164,21 @@ class BagSource:
         """Deserialize recorded bytes to a rosbags message object (offline tools)."""
         return self.reader.deserialize(raw, msgtype)
 
-    def read_topic(self, topic):
-        """All messages of one topic as ``[(t_ns, rosbags message)]`` (offline tools)."""
+    def read_topic(self, topic, progress=None):
+        """All messages of one topic as ``[(t_ns, rosbags message)]`` (offline tools).
+
+        :param progress: optional ``progress(iterable, desc=..., total=...)`` wrapper
+            (a tqdm-like progress bar).
+        """
         if topic not in self.topics:
             raise BagError(f'topic {topic!r} not in {self.path!r}; it has '
                            f'{sorted(self.topics)!r}')
         conns = [c for c in self.reader.connections if c.topic == topic]
         out = []
-        for conn, t, raw in self._guarded(self.reader.messages(connections=conns)):
+        it = self._guarded(self.reader.messages(connections=conns))
+        if progress is not None:
+            it = progress(it, desc=f'reading {topic}', total=self.topics[topic].count)
+        for conn, t, raw in it:
             try:
                 out.append((t, self.reader.deserialize(raw, conn.msgtype)))
             except Exception as e:
