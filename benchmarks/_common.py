@@ -111,3 +111,26 @@ def timed(fn, *args):
     t0 = time.perf_counter()
     r = fn(*args)
     return r, time.perf_counter() - t0
+
+
+def start_driver(code, args, env):
+    """Start a publisher script (``python -c code args``) and wait for 'driver ready'."""
+    import subprocess
+    driver = subprocess.Popen([sys.executable, '-c', code, *map(str, args)], env=env,
+                              stdout=subprocess.PIPE, text=True, start_new_session=True)
+    first = driver.stdout.readline()
+    if 'driver ready' not in first:
+        raise RuntimeError(first + driver.stdout.read())
+    return driver
+
+
+def collect_diagnostics(node):
+    """Subscribe /diagnostics; return the dict {status name: {key: value}} it keeps fresh."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    diags = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            diags[st.name] = {kv.key: kv.value for kv in st.values}
+    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    return diags

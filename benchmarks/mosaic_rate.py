@@ -21,6 +21,8 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(120 + os.getpid() % 20))
 
 BIN = os.path.dirname(sys.executable)
 
+from _common import collect_diagnostics, start_driver  # noqa: E402
+
 DRIVER = r'''
 import sys, time, numpy as np, rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -78,7 +80,6 @@ def main():
     """Run the benchmark and print its figures."""
     import psutil
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--seconds', type=float, default=60.0)
     ap.add_argument('--fps', type=float, default=30.0)
@@ -93,19 +94,10 @@ def main():
     log = open(os.path.join(os.environ.get('TMPDIR', '/tmp'), 'mosaic_rate_node.log'), 'w')
     mosaic = subprocess.Popen([os.path.join(BIN, 'mosaic_node'), *extra], env=env,
                               start_new_session=True, stdout=log, stderr=subprocess.STDOUT)
-    driver = subprocess.Popen([sys.executable, '-c', DRIVER, str(a.fps), str(a.seconds),
-                               str(a.width), str(a.height)], env=env, stdout=subprocess.PIPE,
-                              text=True, start_new_session=True)
-    first = driver.stdout.readline()
-    assert 'driver ready' in first, first + driver.stdout.read()
+    driver = start_driver(DRIVER, (a.fps, a.seconds, a.width, a.height), env)
     rclpy.init()
     node = rclpy.create_node('mosaic_monitor')
-    diags = {}
-
-    def on_diag(msg):
-        for st in msg.status:
-            diags[st.name] = {kv.key: kv.value for kv in st.values}
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    diags = collect_diagnostics(node)
     proc = psutil.Process(mosaic.pid)
     proc.cpu_percent(None)
     cpu = []

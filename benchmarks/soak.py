@@ -24,6 +24,8 @@ import numpy as np  # noqa: E402
 
 BIN = os.path.dirname(sys.executable)
 
+from _common import collect_diagnostics, start_driver  # noqa: E402
+
 DRIVER = r'''
 import sys, time, numpy as np, rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -100,7 +102,6 @@ def main():
     """Run the soak and print its figures."""
     import psutil
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--minutes', type=float, default=10.0)
     ap.add_argument('--imu-rate', type=float, default=1000.0)
@@ -115,19 +116,10 @@ def main():
                                  stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
              for n in ('ukf_node', 'mosaic_node')}
     time.sleep(12.0)   # kernel compile / load
-    driver = subprocess.Popen([sys.executable, '-c', DRIVER, str(a.imu_rate), str(a.fps),
-                               str(seconds)], env=env, stdout=subprocess.PIPE, text=True,
-                              start_new_session=True)
-    first = driver.stdout.readline()
-    assert 'driver ready' in first, first + driver.stdout.read()
+    driver = start_driver(DRIVER, (a.imu_rate, a.fps, seconds), env)
     rclpy.init()
     node = rclpy.create_node('soak_monitor')
-    diags = {}
-
-    def on_diag(msg):
-        for st in msg.status:
-            diags[st.name] = {kv.key: kv.value for kv in st.values}
-    node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
+    diags = collect_diagnostics(node)
     ps = {n: psutil.Process(p.pid) for n, p in procs.items()}
     for p in ps.values():
         p.cpu_percent(None)

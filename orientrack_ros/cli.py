@@ -176,7 +176,7 @@ def cmd_convert_bag(args):
     return 0
 
 
-def _bag_output_args(p, what):
+def _bag_output_args(p):
     p.add_argument('-o', '--output', required=True, help='bag folder to create')
     p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap',
                    help='rosbag2 storage (default mcap, as Jazzy)')
@@ -214,7 +214,7 @@ def build_parser():
                        description='Runs the recorder node until Ctrl-C.')
     r.add_argument('--topics', nargs='*', help='absolute topic names (default: the graph '
                    'outputs)')
-    _bag_output_args(r, 'record')
+    _bag_output_args(r)
     r.set_defaults(func=cmd_record)
     c = sub.add_parser('calibrate', help='fit an ESE 650 calibration against Vicon')
     c.add_argument('--data', default=os.path.join('..', 'shared', 'data', 'ese650'),
@@ -235,7 +235,7 @@ def build_parser():
                    help="calibration JSON (orientrack calibrate), or 'datasheet'; default: "
                    'the calibration fitted on the public sets that ships with the package')
     e.add_argument('--hfov', type=float, default=60.0, help='camera horizontal FOV, deg')
-    _bag_output_args(e, 'ese650')
+    _bag_output_args(e)
     e.set_defaults(func=cmd_import_ese650)
     b = sub.add_parser('import-broad', help='BROAD trial .mat -> bag',
                        description='Converts a BROAD benchmark trial into a rosbag2 bag with '
@@ -243,7 +243,7 @@ def build_parser():
     b.add_argument('trial', help='BROAD data_mat/NN_*.mat')
     b.add_argument('--start-time', type=float, default=1000.0,
                    help='stamp of the first sample, s (BROAD time starts at 0)')
-    _bag_output_args(b, 'broad')
+    _bag_output_args(b)
     b.set_defaults(func=cmd_import_broad)
     y = sub.add_parser('synth', help='generate the built-in synthetic data set as a bag',
                        description='A rotating camera with an IMU: stationary start, pan '
@@ -259,11 +259,11 @@ def build_parser():
     y.add_argument('--scene', help='equirectangular image to render from (default: '
                    'procedural)')
     y.add_argument('--seed', type=int, default=0)
-    _bag_output_args(y, 'synth')
+    _bag_output_args(y)
     y.set_defaults(func=cmd_synth)
     v = sub.add_parser('convert-bag', help='any bag (ROS 1 too) -> rosbag2 mcap or sqlite3')
     v.add_argument('input')
-    _bag_output_args(v, 'convert')
+    _bag_output_args(v)
     v.set_defaults(func=cmd_convert_bag)
     return p
 

@@ -7,7 +7,6 @@ the ground truth of the input bag and ``panorama.png``, ``orientation.png`` and
 ``report.md`` are written.
 """
 
-import glob
 import os
 import shutil
 import signal
@@ -55,45 +54,56 @@ def config_file(name):
 
 
 class Proc:
-    """A child node in its own process group, output in a log file."""
+    """A node in its own process group, output kept in a log file.
 
-    def __init__(self, name, args, log_dir, env):
+    Stopped with SIGINT (or another signal) to the whole group, SIGKILL if it hangs.
+    The tests use the same class to run nodes for real.
+    """
+
+    def __init__(self, name, args=(), log_dir=None, env=None):
+        import tempfile
         self.name = name
-        self.log_path = os.path.join(log_dir, f'{name}.log')
+        self.log_path = os.path.join(log_dir or tempfile.mkdtemp(), f'{name}.log')
         self._log = open(self.log_path, 'w')
-        self.p = subprocess.Popen([executable(name), *args], stdout=self._log,
-                                  stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.proc = subprocess.Popen([executable(name), *args], stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True,
+                                     env=env if env is not None else dict(os.environ))
 
-    def text(self):
-        """Output so far."""
-        self._log.flush()
+    def output(self):
+        """All output so far."""
+        if not self._log.closed:
+            self._log.flush()
         with open(self.log_path) as f:
             return f.read()
 
-    def wait_for(self, text, timeout):
+    def wait_for_output(self, text, timeout=20.0):
         """Wait until ``text`` is in the output; return whether it came."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if text in self.text():
+            if text in self.output():
                 return True
-            if self.p.poll() is not None:
-                return text in self.text()
+            if self.proc.poll() is not None:
+                return text in self.output()
             time.sleep(0.05)
         return False
 
-    def stop(self, timeout=15.0):
-        """SIGINT to the group; SIGKILL if it hangs. Returns the exit code."""
-        if self.p.poll() is None:
+    def alive(self):
+        """Return True while the process runs."""
+        return self.proc.poll() is None
+
+    def stop(self, sig=signal.SIGINT, timeout=15.0):
+        """Send ``sig`` to the process group and wait; return the exit code."""
+        if self.proc.poll() is None:
             try:
-                os.killpg(self.p.pid, signal.SIGINT)
-                self.p.wait(timeout)
+                os.killpg(self.proc.pid, sig)
+                self.proc.wait(timeout)
             except ProcessLookupError:
                 pass
             except subprocess.TimeoutExpired:
-                os.killpg(self.p.pid, signal.SIGKILL)
-                self.p.wait()
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
         self._log.close()
-        return self.p.returncode
+        return self.proc.returncode
 
 
 def _params(name):
@@ -143,21 +153,21 @@ def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=
                                           *sim], logs, env)
             procs += [ukf, mosaic]
             for p, text in ((ukf, 'subscribed'), (mosaic, 'subscribed')):
-                if not p.wait_for(text, 90):
-                    raise OrientrackError(f'{p.name} did not start: {p.text()[-2000:]}')
+                if not p.wait_for_output(text, 90):
+                    raise OrientrackError(f'{p.name} did not start: {p.output()[-2000:]}')
             player = Proc('bag_replay', ['--ros-args', *_params('bag_replay'), *replay_args],
                           logs, env)
             procs.append(player)
         log(f'replaying {bag} ({span:.1f} s at rate {rate:g}) through '
             f'{"one process" if single_process else "separate processes"}; logs in {logs}')
         try:
-            player.p.wait(timeout)
+            player.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             raise OrientrackError(f'replay did not finish in {timeout:.0f} s') from None
-        codes[player.name] = player.p.returncode
-        if player.p.returncode != 0:
-            raise OrientrackError(f'{player.name} failed ({player.p.returncode}): '
-                                  f'{player.text()[-2000:]}')
+        codes[player.name] = player.proc.returncode
+        if player.proc.returncode != 0:
+            raise OrientrackError(f'{player.name} failed ({player.proc.returncode}): '
+                                  f'{player.output()[-2000:]}')
         time.sleep(2.5)   # the last panorama (published at 1 Hz) and diagnostics
     finally:
         for p in reversed(procs):
@@ -183,17 +193,14 @@ def _last_diagnostics(bag):
 
 
 def _last_image(bag, topic):
+    """Return the newest image on ``topic`` as (H, W, 3) uint8 RGB, or None."""
     from .io.bags import BagSource
+    from .nodes.conversions import image_to_rgb
     with BagSource(bag) as b:
         if topic not in b.topics:
             return None
         msgs = b.read_topic(topic)
-    if not msgs:
-        return None
-    m = msgs[-1][1]
-    ch = 3 if m.encoding == 'rgb8' else 1
-    img = np.asarray(m.data, dtype=np.uint8).reshape(m.height, m.step)[:, :m.width * ch]
-    return img.reshape(m.height, m.width, ch) if ch == 3 else img
+    return image_to_rgb(msgs[-1][1]) if msgs else None
 
 
 def _diag(diags, suffix):
@@ -237,7 +244,7 @@ def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_p
     pano = _last_image(g['bag'], '/panorama')
     cov = _last_image(g['bag'], '/panorama/coverage')
     if pano is not None:
-        covm = cov > 0 if cov is not None else np.any(pano > 0, axis=2)
+        covm = cov[:, :, 0] > 0 if cov is not None else np.any(pano > 0, axis=2)
         save_panorama(os.path.join(out, 'panorama.png'), pano, covm)
         report['coverage'] = float(covm.mean())
         files.append('panorama.png')
@@ -288,9 +295,3 @@ def demo_report(r, single_process, rate):
               f'| wall time (graph / whole demo) | {r["wall_s"]:.1f} / {r["total_s"]:.1f} s |',
               '']
     return '\n'.join(lines) + '\n'
-
-
-def clean_partial(out):
-    """Remove partial bags a killed run left behind."""
-    for p in glob.glob(os.path.join(out, '*.partial')):
-        shutil.rmtree(p, ignore_errors=True)

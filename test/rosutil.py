@@ -1,83 +1,34 @@
 """Helpers for tests that run nodes for real: processes, a test-side rclpy node."""
 
 import os
-import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
 
 import numpy as np
 
+from orientrack_ros.demo import Proc
+
 VENV_BIN = os.path.dirname(sys.executable)
-
-
-def executable(name):
-    """Path of an installed console script (the venv's bin, else PATH)."""
-    p = os.path.join(VENV_BIN, name)
-    if os.path.exists(p):
-        return p
-    found = shutil.which(name)
-    if not found:
-        raise RuntimeError(f'{name} is not installed: run make install')
-    return found
-
 
 #: every NodeProcess started and not yet stopped (conftest stops leftovers after a test)
 RUNNING = []
 
 
-class NodeProcess:
-    """A node in its own process group; stopped with SIGINT, output kept in a file."""
+class NodeProcess(Proc):
+    """:class:`orientrack_ros.demo.Proc`, registered so a failed test cannot leak it."""
 
     def __init__(self, name, args=(), log_dir=None):
-        import tempfile
-        self.log_path = os.path.join(log_dir or tempfile.mkdtemp(), f'{name}.log')
-        self._log = open(self.log_path, 'w')
-        self.proc = subprocess.Popen([executable(name), *args], stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True,
-                                     env=dict(os.environ))
+        super().__init__(name, args, log_dir)
         RUNNING.append(self)
 
-    def output(self):
-        """All output so far."""
-        if not self._log.closed:
-            self._log.flush()
-        with open(self.log_path) as f:
-            return f.read()
-
-    def wait_for_output(self, text, timeout=20.0):
-        """Wait until ``text`` appears in the output; return True if it did."""
-        end = time.time() + timeout
-        while time.time() < end:
-            if text in self.output():
-                return True
-            if self.proc.poll() is not None:
-                return text in self.output()
-            time.sleep(0.05)
-        return False
-
-    def alive(self):
-        """True while the process runs."""
-        return self.proc.poll() is None
-
     def stop(self, sig=signal.SIGINT, timeout=10.0):
-        """Send ``sig`` to the process group and wait; return the exit code."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        self._log.close()
+        """Stop as :meth:`Proc.stop` and forget the process."""
+        code = super().stop(sig, timeout)
         if self in RUNNING:
             RUNNING.remove(self)
-        return self.proc.returncode
+        return code
 
 
 class Spinner:

@@ -196,7 +196,36 @@ def procedural_scene(width=2048, height=1024, seed=0):
     return np.clip(img * 255, 0, 255).astype(np.uint8)
 
 
-# per-frame kernel --------------------------------------------------------------------
+# per-frame kernels ---------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline='always')
+def _project(m, fx, fy, cx, cy, ce, se, ca, sa, w, h):
+    """Frame pixel (px, py) that sees a canvas ray; px < 0 when the frame does not.
+
+    The ray is given by the cos/sin of its elevation and azimuth.
+    """
+    dx, dy, dz = ce * ca, ce * sa, se
+    z = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
+    if z <= 1e-9:
+        return -1.0, -1.0
+    px = fx * (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz) / z + cx
+    py = fy * (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz) / z + cy
+    if px < 0.0 or py < 0.0 or px > w - 1.0 or py > h - 1.0:
+        return -1.0, -1.0
+    return px, py
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _bilinear(frame, px, py, k):
+    """Channel k of the frame at (px, py), bilinear (inside the frame)."""
+    h, w = frame.shape[0], frame.shape[1]
+    x0 = min(int(px), w - 2)
+    y0 = min(int(py), h - 2)
+    ax = px - x0
+    ay = py - y0
+    return ((1 - ay) * ((1 - ax) * frame[y0, x0, k] + ax * frame[y0, x0 + 1, k])
+            + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
            acc, wsum, wta, best, wgt_edge, age, fidx):
@@ -214,26 +243,14 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
         se, ce = sin_el[r], cos_el[r]
         for ic in range(cols.shape[0]):
             c = cols[ic]
-            dx, dy, dz = ce * cos_az[c], ce * sin_az[c], se
-            z = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
-            if z <= 1e-9:
+            px, py = _project(m, fx, fy, cx, cy, ce, se, cos_az[c], sin_az[c], w, h)
+            if px < 0.0:
                 continue
-            x = (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz) / z
-            y = (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz) / z
-            px = fx * x + cx
-            py = fy * y + cy
-            if px < 0.0 or py < 0.0 or px > w - 1.0 or py > h - 1.0:
-                continue
-            x0 = min(int(px), w - 2)
-            y0 = min(int(py), h - 2)
-            ax = px - x0
-            ay = py - y0
             wt = min(px, w - 1.0 - px, py, h - 1.0 - py) + 0.5
             wt = min(wt / wgt_edge, 1.0)
             n += 1
             for k in range(3):
-                v = ((1 - ay) * ((1 - ax) * frame[y0, x0, k] + ax * frame[y0, x0 + 1, k])
-                     + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
+                v = _bilinear(frame, px, py, k)
                 if mode == 0:
                     acc[r, c, k] = v
                 else:
@@ -277,22 +294,11 @@ def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az
                 canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (3.0 * ws)
             else:
                 canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / 3.0
-            dx, dy, dz = ce * cos_az[c], ce * sin_az[c], se
-            z = m[2, 0] * dx + m[2, 1] * dy + m[2, 2] * dz
-            if z <= 1e-9:
+            px, py = _project(m, fx, fy, cx, cy, ce, se, cos_az[c], sin_az[c], w, h)
+            if px < 0.0:
                 continue
-            px = fx * (m[0, 0] * dx + m[0, 1] * dy + m[0, 2] * dz) / z + cx
-            py = fy * (m[1, 0] * dx + m[1, 1] * dy + m[1, 2] * dz) / z + cy
-            if px < 0.0 or py < 0.0 or px > w - 1.0 or py > h - 1.0:
-                continue
-            x0 = min(int(px), w - 2)
-            y0 = min(int(py), h - 2)
-            ax = px - x0
-            ay = py - y0
-            v = 0.0
-            for k in range(3):
-                v += ((1 - ay) * ((1 - ax) * frame[y0, x0, k] + ax * frame[y0, x0 + 1, k])
-                      + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
+            v = _bilinear(frame, px, py, 0) + _bilinear(frame, px, py, 1) + _bilinear(
+                frame, px, py, 2)
             out[ir, ic] = v / 3.0
             wout[ir, ic] = 1.0
 

@@ -160,10 +160,6 @@ class BagSource:
         self.target.deserialize_cdr(raw, msgtype)
         return bytes(raw)
 
-    def deserialize(self, raw, msgtype):
-        """Deserialize recorded bytes to a rosbags message object (offline tools)."""
-        return self.reader.deserialize(raw, msgtype)
-
     def read_topic(self, topic, progress=None):
         """All messages of one topic as ``[(t_ns, rosbags message)]`` (offline tools).
 

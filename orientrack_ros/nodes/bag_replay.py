@@ -235,6 +235,8 @@ class BagReplay(Node):
             self.exit_code = 1
             self._shutdown()
         except Exception as e:  # never die silently in the background
+            if self._stopping or not self.context.ok():
+                return      # SIGINT/SIGTERM shut the context down under a publish
             self.get_logger().error(f'playback failed: {type(e).__name__}: {e}')
             self.exit_code = 1
             self._shutdown()

@@ -162,7 +162,6 @@ class MosaicNode(Node):
         self._last_size = None
         self._dirty = False
         self._last_stamp_msg = None
-        self._last_orient_wall = None
         self._rate_imgs = collections.deque(maxlen=200)
         self.published = 0
         self._render_request = threading.Event()
@@ -282,10 +281,16 @@ class MosaicNode(Node):
                             canvas=self.reset_on_jump)
 
     def _on_orientation(self, msg):
+        self._timed(self._handle_orientation, msg, self.orient_cb_time)
+
+    def _on_image(self, msg):
+        self._timed(self._handle_image, msg, self.image_cb_time)
+
+    def _timed(self, handler, msg, stats):
         self._check_clock_jump()
         t0 = time.perf_counter()
-        self._handle_orientation(msg)
-        self.orient_cb_time.add(time.perf_counter() - t0)
+        handler(msg)
+        stats.add(time.perf_counter() - t0)
 
     def _handle_orientation(self, msg):
         self.orient_in += 1
@@ -309,7 +314,6 @@ class MosaicNode(Node):
         if newest is not None and t - newest > 1.0:
             self.get_logger().info(f'orientation stream resumed after {t - newest:.2f} s')
         self.world_frame = msg.header.frame_id or self.world_frame
-        self._last_orient_wall = time.monotonic()
         with self._lock:
             self.buffer.add(t, q / n)
         if self.pending:
@@ -341,12 +345,6 @@ class MosaicNode(Node):
             cam = Camera.from_hfov(w, h, self.hfov)
         self._cam = cam.check()
         return cam
-
-    def _on_image(self, msg):
-        self._check_clock_jump()
-        t0 = time.perf_counter()
-        self._handle_image(msg)
-        self.image_cb_time.add(time.perf_counter() - t0)
 
     def _handle_image(self, msg):
         self.frames_in += 1
