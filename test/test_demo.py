@@ -25,8 +25,8 @@ def test_demo_writes_its_outputs_and_they_make_sense(demo):
     assert ev.gyro_only.total > ev.ukf.total            # the filter beats raw integration
     assert ev.n >= 0.95 * (demo['inputs'] - 200)        # every input after the 1 s init
     m = demo['mosaic']
-    assert int(m['frames_painted']) >= 80               # 15 fps, ~7 s with orientation
-    assert int(m['frames_received']) == 120
+    assert int(m['frames_painted']) >= 80, demo['text']   # 15 fps, ~7 s with orientation
+    assert int(m['frames_received']) == 120, demo['text']
     assert 0.15 < demo['coverage'] < 0.8
     png = cv2.imread([f for f in demo['files'] if f.endswith('panorama.png')][0],
                      cv2.IMREAD_UNCHANGED)
@@ -42,4 +42,4 @@ def test_one_process_gives_the_same_results(demo, tmp_path):
     a, b = demo['evaluation'].ukf, single['evaluation'].ukf
     assert abs(a.total - b.total) < 0.2 and abs(a.inclination - b.inclination) < 0.1, (a, b)
     assert abs(single['estimates'] - demo['estimates']) <= 2, single['text']
-    assert abs(single['coverage'] - demo['coverage']) < 0.02, single['text']
+    assert abs(single['coverage'] - demo['coverage']) < 0.02, (single['text'], demo['text'])

@@ -194,3 +194,51 @@ def test_sigterm_saves_the_panorama(mosaic):
     assert png.shape == (H, W, 4)
     alpha = png[:, :, 3]
     assert 0.01 < (alpha == 255).mean() < 0.9 and set(np.unique(alpha)) <= {0, 255}
+
+
+WARM_UP_CHECK = r'''
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from orientrack_ros.core import _kernel, panorama as P, quaternion as quat, ukf
+from orientrack_ros.nodes.mosaic_node import warm_up
+
+def signatures():
+    return {(m.__name__, n): list(d.signatures) for m in (P, _kernel)
+            for n, d in vars(m).items() if isinstance(d, CPUDispatcher)}
+
+nodes = [P.Mosaic(2048, 1024, 'equirectangular', b, refine_heading=True) for b in P.BLENDS]
+warm_up(nodes[0])
+f = ukf.OrientationUKF()
+f.warm_up()
+before = signatures()
+# what the nodes then do: the first frames of a turning camera, the first IMU samples
+scene = P.procedural_scene(1024, 512)
+cam = P.Camera.from_hfov(320, 240, 60.0)
+view = P.ViewRenderer(scene, cam)
+for m in nodes:
+    for i in range(m.register_age + 5):
+        q = quat.from_euler(np.array([0.0, 0.1, 0.02 * i]))
+        m.add(view.render(q), q, cam)
+    m.render()
+assert nodes[P.BLENDS.index('two_band')].registered > 0   # registration did run
+n = 300
+t = np.arange(n) * 0.005
+gyro = np.tile([0.01, -0.02, 0.3], (n, 1))
+accel = np.tile([0.0, 0.0, 9.81], (n, 1))
+f.initialise(ukf.initial_state(t[:200], gyro[:200], accel[:200], f.params))
+for k in range(200, n):
+    f.step(t[k] - t[k - 1], gyro[k], accel[k])
+after = signatures()
+print([(k, [str(s) for s in after[k] if s not in before[k]])
+       for k in after if after[k] != before[k]])
+'''
+
+
+def test_warm_up_leaves_nothing_to_compile_for_the_first_frames():
+    """A cold numba cache must not stall the first frames (seen in CI: 22 frames lost)."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, '-c', WARM_UP_CHECK], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip() == '[]', out.stdout

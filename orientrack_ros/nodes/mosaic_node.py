@@ -41,16 +41,18 @@ def save_panorama(path, rgb, coverage):
 
 
 def warm_up(mosaic):
-    """Compile every kernel the mosaic uses (paint, register, render) on a tiny canvas.
+    """Compile every kernel the mosaic uses (paint, register, render) on a small canvas.
 
-    Then the first frames are not stalled by numba.
+    Then the first frames are not stalled by numba: compiling the registration kernel
+    alone takes over a second with a cold cache. Registration is compiled whatever
+    ``refine_heading`` says, since it can be switched on at run time.
     """
+    cam = Camera.from_hfov(64, 48, 60.0)
+    frame = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
     for blend in BLENDS:
-        m = Mosaic(64, 32, mosaic.projection, blend, mosaic.extrinsic,
-                   refine_heading=mosaic.refine_heading)
-        cam = Camera.from_hfov(32, 24, 60.0)
-        frame = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
-        for yaw in (0.0, 0.01):
+        m = Mosaic(256, 128, mosaic.projection, blend, mosaic.extrinsic,
+                   refine_heading=True, register_age=1)
+        for yaw in (0.0, 0.002, 0.004, 0.006):
             m.add(frame, [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], cam)
         m.render()
 
