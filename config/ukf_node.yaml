@@ -2,9 +2,9 @@
 #   ros2 run orientrack_ros ukf_node --ros-args --params-file config/ukf_node.yaml
 ukf_node:
   ros__parameters:
-    # relative |a| deviation at which the accel noise doubles [0.001, 10.0]
+    # ||a_lp|-g|/g at which the accel noise doubles [0.001, 10.0]
     accel_adapt: 0.2
-    # skip the accel update when ||a|-g|/g exceeds this [0.001, 10.0]
+    # skip the accel update when ||a_lp|-g|/g exceeds this (a_lp: the low-passed accel) [0.001, 10.0]
     accel_gate: 0.5
     # noise of the measured gravity direction, rad [0.0001, 3.0]
     accel_noise: 0.1

@@ -69,8 +69,9 @@ def markdown(path):
             desc = desc.replace(r.group(0), '')
         ro = ' (read-only)' in desc
         desc = desc.replace(' (read-only)', '')
+        desc = desc.replace('|', '\\|')     # a literal bar inside a table cell
         rows.append(f'| `{name}` | `{value.strip()}` | {rng}{" read-only" if ro else ""} | '
-                    f'{desc.replace("|", "/")} |')
+                    f'{desc} |')
     return '\n'.join(rows)
 
 

@@ -380,10 +380,13 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     # accelerometer update
     g = prm[P_GRAVITY]
     an = math.sqrt(accel[0] ** 2 + accel[1] ** 2 + accel[2] ** 2)
-    dev = abs(an - g) / g
     zm = np.empty(3)
     lowpass_accel(aux, gyro, accel, b, dt, prm, frozen, zm)
     zn = math.sqrt(zm[0] ** 2 + zm[1] ** 2 + zm[2] ** 2)
+    # the measurement is the low-passed accel: what is left of linear acceleration in
+    # it shows as its magnitude departing from g (the raw |a| would also count the
+    # oscillating accelerations that the low-pass has already removed)
+    dev = abs(zn - g) / g
     dx = np.zeros(n)
     if an > 0.0 and zn > 0.0 and dev <= prm[P_ACCEL_GATE]:
         flags |= F_ACCEL_USED

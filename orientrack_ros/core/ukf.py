@@ -11,8 +11,9 @@ unit-norm constraint. One step:
 3. the mean quaternion by gradient descent on the rotation-vector residuals (each
    residual is the shortest rotation, so ``q`` and ``-q`` agree), capped iterations and
    a convergence threshold;
-4. the accelerometer direction compared with the world z axis seen from each point;
-   skipped when ``| |a| - g | / g`` exceeds ``accel_gate`` and down-weighted below it;
+4. the accelerometer, low-passed in a frame that turns with the gyro (``accel_tau``),
+   its direction compared with the world z axis seen from each point; skipped when
+   ``| |a_lp| - g | / g`` exceeds ``accel_gate`` and down-weighted below it;
 5. while at rest (gyro and accel steady for ``rest_time``) a zero-rate measurement of
    the bias, which makes the vertical gyro bias observable;
 6. ``P`` symmetrised; a factorisation failure is repaired and reported.
@@ -41,8 +42,8 @@ class UKFParams:
     gyro_noise: float = 0.01          #: rad/sqrt(s), process noise (angle random walk)
     bias_noise: float = 5e-5          #: rad/s/sqrt(s), gyro bias random walk
     accel_noise: float = 0.1          #: rad, noise of the measured gravity direction
-    accel_gate: float = 0.5           #: | |a| - g | / g above which the accel update is skipped
-    accel_adapt: float = 0.2          #: relative deviation at which the accel noise doubles
+    accel_gate: float = 0.5           #: | |a_lp| - g | / g above which the accel update is skipped
+    accel_adapt: float = 0.2          #: | |a_lp| - g | / g at which the accel noise doubles
     gravity: float = GRAVITY          #: m/s^2
     max_iterations: int = 20          #: cap of the quaternion-mean iterations
     mean_tolerance: float = 1e-9      #: rad, convergence threshold of the quaternion mean

@@ -46,10 +46,10 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     Pp = W.T @ W / m
     g = prm[K.P_GRAVITY]
     an = np.linalg.norm(accel)
-    dev = abs(an - g) / g
     zm = np.empty(3)
     K.lowpass_accel(aux, gyro, accel, b, dt, prm, frozen, zm)
     zn = np.linalg.norm(zm)
+    dev = abs(zn - g) / g     # of the low-passed accel, the measurement used
     dx = np.zeros(n)
     if an > 0 and zn > 0 and dev <= prm[K.P_ACCEL_GATE]:
         flags |= K.F_ACCEL_USED
