@@ -105,13 +105,13 @@ def main():
     os.killpg(node_p.pid, signal.SIGINT)
     node_p.wait(10)
     n_sent = int(args.rate * args.seconds)
-    n_init = int(args.rate * 1.0) + 1
     lat_ms = np.array(lat) * 1e3
     print(f'publisher: {sent}')
-    print(f'ukf_node: received {vals.get("received")}, published {vals.get("published")}, '
-          f'dropped {vals.get("dropped")}, missing upstream {vals.get("missing_input_samples")} '
-          f'(first {n_init} samples initialise, unpublished)')
-    print(f'listener got {len(lat)} of {n_sent - n_init} expected on imu/data')
+    print(f'ukf_node: received {vals.get("received")} of {n_sent}, published '
+          f'{vals.get("published")} (the first second of samples initialises, unpublished), '
+          f'dropped {vals.get("dropped")}, missing upstream '
+          f'{vals.get("missing_input_samples")} (inferred from stamp gaps)')
+    print(f'listener got {len(lat)} of the {vals.get("published")} published on imu/data')
     print(f'node receive->publish latency ms: p50 {vals.get("latency_p50_ms")}, '
           f'p99 {vals.get("latency_p99_ms")}, max {vals.get("latency_max_ms")}')
     if lat:

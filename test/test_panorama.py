@@ -9,7 +9,7 @@ from conftest import DATA
 from orientrack_ros.core import panorama as P
 from orientrack_ros.core import quaternion as quat
 from orientrack_ros.core.errors import OrientrackError
-from orientrack_ros.core.sync import OrientationBuffer
+from orientrack_ros.core.sync import GapCounter, OrientationBuffer
 
 W, H = 512, 256
 CAM = P.Camera.from_hfov(160, 120, 60.0)
@@ -158,3 +158,33 @@ def test_orientation_buffer_slerps_and_refuses_gaps():
     for k in range(200):
         b.add(1.3 + 0.01 * k, q0)
     assert b.oldest >= b.newest - 1.0      # bounded by span
+
+
+def count_gaps(stamps, **kw):
+    g = GapCounter(**kw)
+    for dt in np.diff(stamps):
+        g.add(dt)
+    for _ in range(g.hold + 1):            # the stream goes on regularly afterwards
+        g.add(g.period)
+    return g.missing
+
+
+def test_gap_counter_counts_lost_samples_not_late_ones():
+    rng = np.random.default_rng(0)
+    t = np.arange(20000) * 1e-3
+    lost = np.sort(rng.choice(np.arange(100, 19900), 300, replace=False))
+    assert count_gaps(np.delete(t, lost)) == 300
+    # a publisher stamping at publish time: 2 % of the samples come 1-4 ms late and
+    # the next ones catch up at once (stamps a few us apart); none is lost
+    late = t + rng.normal(0, 2e-5, t.size)
+    for k in rng.choice(np.arange(100, 19900), 400, replace=False):
+        d = rng.uniform(1e-3, 4e-3)
+        late[k:k + int(d / 1e-3) + 1] = np.maximum(late[k:k + int(d / 1e-3) + 1], t[k] + d)
+        late[k:k + 6] += np.arange(6) * 1e-6
+    late = np.maximum.accumulate(late) + np.arange(t.size) * 1e-9
+    assert count_gaps(late) <= 10
+    # losing most frames (a slow best-effort reader): a low quantile finds the period
+    frames = np.arange(3000) / 30.0
+    keep = np.sort(rng.choice(frames.size, 900, replace=False))
+    missing = count_gaps(frames[keep], quantile=0.1, hold=3, window=100)
+    assert abs(missing - (keep[-1] - keep[0] + 1 - keep.size)) <= 0.05 * 2100

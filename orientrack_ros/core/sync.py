@@ -1,4 +1,4 @@
-"""Orientation at an arbitrary stamp: a bounded buffer interpolated by slerp."""
+"""Stream timing: orientation at an arbitrary stamp (slerp), samples lost upstream."""
 
 import collections
 
@@ -77,3 +77,55 @@ class OrientationBuffer:
         if t1 - t0 > self.max_gap:
             return None, 'gap'
         return quat.slerp(self._q[i - 1], self._q[i], (t - t0) / (t1 - t0)), ''
+
+
+class GapCounter:
+    """Samples lost before a node, inferred from the stamp steps of a constant-rate source.
+
+    A step of about k periods means k - 1 samples missing, unless the source was only
+    late: a driver that stamps at publish time and falls behind sends the late sample
+    and then catches up with steps much shorter than a period. So gaps are held for
+    ``hold`` samples, each catch-up step (shorter than half a period) cancels one, and
+    what is left is then counted as missing.
+
+    The period is the ``quantile`` of the last ``window`` steps (catch-up steps left
+    out): the median suits a source that loses little; a low quantile one that loses
+    most of its samples, where most steps span several periods.
+    """
+
+    def __init__(self, quantile=0.5, hold=20, window=200):
+        self.quantile = float(quantile)
+        self.hold = int(hold)
+        self._steps = collections.deque(maxlen=int(window))
+        self._n = 0
+        self.period = None     #: s, current estimate of the source period
+        self.missing = 0       #: samples judged lost so far
+        self._pending = 0
+        self._age = 0
+
+    def reset(self):
+        """Forget the stream (restart, time jump)."""
+        self.__init__(self.quantile, self.hold, self._steps.maxlen)
+
+    def add(self, dt):
+        """Account for one stamp step dt > 0 (s); return the samples newly judged lost."""
+        confirmed = 0
+        if self.period is not None:
+            if dt > 1.9 * self.period:
+                if not self._pending:
+                    self._age = 0
+                self._pending += int(round(dt / self.period)) - 1
+            elif dt < 0.5 * self.period and self._pending:
+                self._pending -= 1          # a late sample catching up, not a loss
+            if self._pending:
+                self._age += 1
+                if self._age > self.hold:
+                    confirmed, self._pending = self._pending, 0
+                    self.missing += confirmed
+        if self.period is None or dt >= 0.5 * self.period:   # catch-ups say nothing of it
+            self._steps.append(float(dt))
+        self._n += 1
+        if (self.period is None and self._n >= 5) or self._n % 32 == 0:
+            self.period = float(np.quantile(np.fromiter(self._steps, float),
+                                            self.quantile))
+        return confirmed

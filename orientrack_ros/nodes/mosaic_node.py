@@ -14,7 +14,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
 from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
-from ..core.sync import OrientationBuffer
+from ..core.sync import GapCounter, OrientationBuffer
 from . import conversions as conv
 from . import qos
 from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_jump_back,
@@ -155,12 +155,13 @@ class MosaicNode(Node):
         self.frames_painted = 0
         self.orient_in = 0
         self.resets = 0
-        self.missing_frames = 0
+        # frames lost before the node; a low quantile of the steps as the period: a slow
+        # best-effort consumer loses most frames, so most steps span several periods
+        self.gaps = GapCounter(quantile=0.1, hold=3, window=100)
         self.world_frame = 'odom'
         self._cam_info = None
         self._cam = None
         self._last_img_stamp = None
-        self._img_dts = collections.deque(maxlen=100)
         self._last_size = None
         self._dirty = False
         self._last_stamp_msg = None
@@ -375,7 +376,7 @@ class MosaicNode(Node):
                     self.drops.drop('image_not_newer', f'stamp {t:.6f} <= {last:.6f}')
                     return
             else:
-                self._track_frame_gaps(dt)
+                self.gaps.add(dt)
         self._last_img_stamp = t
         self._last_stamp_msg = msg.header.stamp
         with self._lock:
@@ -389,17 +390,6 @@ class MosaicNode(Node):
                             f'orientation (newest frame {t:.3f} s, newest orientation '
                             f'{self.buffer.newest} s)')
         self.pending.append((t + self.time_offset, rgb, time.monotonic()))
-
-    def _track_frame_gaps(self, dt):
-        """Infer frames lost before the node (transport, driver) from stamp gaps.
-
-        The period is the smallest recent stamp step: losses only ever lengthen steps,
-        so a slow consumer that loses most frames still knows the camera's rate.
-        """
-        self._img_dts.append(dt)
-        nom = min(self._img_dts)
-        if dt > 1.9 * nom:
-            self.missing_frames += int(round(dt / nom)) - 1
 
     def _process_pending(self):
         """Move frames whose orientation is known to the painter's queue (executor)."""
@@ -533,7 +523,7 @@ class MosaicNode(Node):
             'panoramas_published': self.published,
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
-            'missing_input_frames': self.missing_frames,
+            'missing_input_frames': self.gaps.missing,
             'newest_frame_stamp': (f'{self._last_img_stamp:.6f}' if self._last_img_stamp
                                    is not None else 'none'),
             'pending': len(self.pending),

@@ -13,6 +13,7 @@ from std_srvs.srv import Trigger
 from ..core import _kernel as K
 from ..core import quaternion as quat
 from ..core.errors import OrientrackError
+from ..core.sync import GapCounter
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
@@ -109,8 +110,7 @@ class UkfNode(Node):
         self._last_stamp = None
         self._last_frame = None
         self._rate_window = []
-        self._nominal_dt = None   # running estimate of the sample period
-        self.missing_samples = 0  # inferred from stamp gaps: losses upstream of the node
+        self.gaps = GapCounter(quantile=0.5, hold=20)   # losses upstream of the node
         self.add_on_set_parameters_callback(self._validate_params)
         self.add_post_set_parameters_callback(self._apply_params)
         self.pub_imu = self.create_publisher(Imu, 'imu/data', qos.OUTPUT)
@@ -256,16 +256,12 @@ class UkfNode(Node):
 
     def _track_gaps(self, dt):
         """Infer samples lost before the node (DDS, driver) from stamp gaps."""
-        nom = self._nominal_dt
-        if nom is not None and dt > 1.9 * nom:   # well past stamp jitter
-            lost = int(round(dt / nom)) - 1
-            self.missing_samples += lost
+        lost = self.gaps.add(dt)
+        if lost:
             self.get_logger().warning(
-                f'{lost} input sample(s) missing before this one (gap {dt * 1e3:.1f} ms, '
-                f'period {nom * 1e3:.2f} ms); {self.missing_samples} so far',
+                f'{lost} input sample(s) missing (stamp gap at period '
+                f'{self.gaps.period * 1e3:.2f} ms, not caught up); {self.gaps.missing} so far',
                 throttle_duration_sec=5.0)
-        else:
-            self._nominal_dt = dt if nom is None else nom + 0.01 * (dt - nom)
 
     def _initialise_with(self, stamp, gyro, accel):
         self._buffer.append((stamp, gyro, accel))
@@ -342,7 +338,7 @@ class UkfNode(Node):
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
             'resets': self.resets,
-            'missing_input_samples': self.missing_samples,
+            'missing_input_samples': self.gaps.missing,
             'latency_p50_ms': f'{p50:.3f}',
             'latency_p99_ms': f'{p99:.3f}',
             'latency_max_ms': f'{pmax:.3f}',
