@@ -5,7 +5,10 @@ import sys
 
 # Network rule: localhost discovery only, and a domain no other run uses.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+# Always a domain of the run's own, whatever the shell or the Makefile exports: a test
+# must not hear (or disturb) a demo or another test run on the same machine.
+os.environ['ROS_DOMAIN_ID'] = os.environ.get('ORIENTRACK_TEST_DOMAIN_ID',
+                                             str(100 + os.getpid() % 100))
 os.environ.setdefault('RCUTILS_COLORIZED_OUTPUT', '0')
 os.environ.setdefault('PYTHONUNBUFFERED', '1')
 
