@@ -57,7 +57,7 @@ ukf_node:
     # |a| below this (m/s^2) is a zero vector: dropped [0.0, 100.0]
     min_accel: 0.1
     # initial bias std when the start is not at rest, rad/s [1e-06, 10.0]
-    moving_bias_std: 0.05
+    moving_bias_std: 0.01
     # also publish roll, pitch, yaw on "rpy" (read-only)
     publish_rpy: false
     # rest detection: accel deviation threshold, m/s^2 [0.0001, 50.0]

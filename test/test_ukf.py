@@ -67,7 +67,7 @@ def test_heading_is_untouched_by_accelerometer_corrections():
     q0 = f.q.copy()
     target = quat.from_euler([0.2, -0.1, 0.0])
     tilted = quat.rotate_inverse(target, [0.0, 0.0, 9.80665])
-    for _ in range(500):
+    for _ in range(3000):   # the accel low-pass (accel_tau 3 s) has to follow first
         f.step(0.01, np.zeros(3), tilted)
     up = quat.rotate_inverse(f.q, [0.0, 0.0, 1.0])
     np.testing.assert_allclose(up, tilted / 9.80665, atol=2e-3)
@@ -86,6 +86,45 @@ def test_start_in_motion_uses_fallback_and_converges():
     err = orientation_errors(q[1000:], d['q'][1000:])
     assert err.inclination < 1.5, err
     assert np.all(np.isfinite(ang))
+
+
+def moving_start(linear_accel, seed=1):
+    """60 s of a turning, swaying IMU at 200 Hz that is never at rest; gyro bias set."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(12000) / 200.0
+
+    def rpy(t):
+        return np.stack([0.3 * np.sin(0.5 * t), 0.2 * np.sin(0.37 * t + 1), 0.4 * t], -1)
+    q = quat.from_euler(rpy(t))
+    h = 1e-4
+    w = quat.to_rotvec(quat.multiply(quat.conjugate(quat.from_euler(rpy(t - h))),
+                                     quat.from_euler(rpy(t + h)))) / (2 * h)
+    gyro = w + rng.normal(0, 0.005, w.shape) + [0.005, -0.004, 0.003]
+    accel = quat.rotate_inverse(q, [0.0, 0.0, 9.80665] + linear_accel(t))
+    return t, gyro, accel + rng.normal(0, 0.05, accel.shape), q
+
+
+@pytest.mark.parametrize('case', ['vibration', 'swaying'])
+def test_start_in_motion_under_vibration_or_swaying_finds_the_tilt(case):
+    # e.g. a robot whose motors already run, or a hand-held start: the first samples are
+    # far from gravity, so the start averages the accelerometer in a frame turning with
+    # the gyro (and the low-pass starts from that average, not from one sample)
+    if case == 'vibration':
+        def lin(t):
+            return np.stack([15 * np.sin(2 * np.pi * 30 * t), 10 * np.sin(2 * np.pi * 23 * t + 1),
+                             12 * np.sin(2 * np.pi * 41 * t)], -1)
+    else:
+        def lin(t):
+            return np.stack([6 * np.sin(2 * np.pi * 1.5 * t + 1.3),
+                             4 * np.sin(2 * np.pi * 1.1 * t + 2.6), 0 * t], -1)
+    t, gyro, accel, q_true = moving_start(lin)
+    assert not initial_state(t, gyro, accel, UKFParams()).at_rest
+    q = estimate_orientation(t, gyro, accel)
+    first = orientation_errors(q[:2000], q_true[:2000])        # the first 10 s
+    whole = orientation_errors(q, q_true)
+    # before: 21 deg (vibration) and 21 deg (swaying) of inclination in the first 10 s
+    assert first.inclination < (1.0 if case == 'vibration' else 2.5), first
+    assert whole.inclination < 1.5 and whole.total < 10.0, whole
 
 
 def test_frozen_gyro_is_detected_and_not_integrated():

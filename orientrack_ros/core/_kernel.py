@@ -68,7 +68,8 @@ A_ACC_LP = 15     # 3: low-passed accel in the strapdown frame
 A_ACC_INIT = 18   # 1 once the accel low-pass is primed
 A_RING = 19       # FROZEN_WINDOW x 6: recent gyro and accel
 FROZEN_WINDOW = 10
-N_AUX = A_RING + FROZEN_WINDOW * 6
+A_ACC_T = A_RING + FROZEN_WINDOW * 6   # s of accel averaged in the low-pass so far
+N_AUX = A_ACC_T + 1
 
 # flags returned by ukf_step (bit mask)
 F_ACCEL_USED = 1
@@ -239,7 +240,9 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
 
     Gravity is constant in the strapdown frame while linear accelerations of a body
     that goes nowhere average out, so the low-pass removes them without delaying the
-    gravity direction (the idea of VQF, Laidig & Seel 2023). A frozen gyro restarts it.
+    gravity direction (the idea of VQF, Laidig & Seel 2023). It starts as a running
+    mean (as VQF's does) and becomes exponential after ``accel_tau``. A frozen gyro
+    restarts it.
     """
     qg = aux[A_QGYR:A_QGYR + 4]
     if aux[A_ACC_INIT] == 0.0:
@@ -264,8 +267,13 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     if aux[A_ACC_INIT] == 0.0 or frozen:
         lp[0], lp[1], lp[2] = ix, iy, iz
         aux[A_ACC_INIT] = 1.0
+        aux[A_ACC_T] = 0.0
     else:
-        alpha = dt / (prm[P_ACCEL_TAU] + dt)
+        # a running mean until accel_tau of data is in, then exponential: one sample
+        # (vibration, a jolt) never dominates the start, and a slow transient from a bad
+        # start is not mistaken for a rotation the gyro missed (i.e. for gyro bias)
+        aux[A_ACC_T] += dt
+        alpha = dt / (min(prm[P_ACCEL_TAU], aux[A_ACC_T]) + dt)
         lp[0] += alpha * (ix - lp[0])
         lp[1] += alpha * (iy - lp[1])
         lp[2] += alpha * (iz - lp[2])

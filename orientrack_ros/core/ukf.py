@@ -64,7 +64,7 @@ class UKFParams:
     init_tilt_std: float = 0.05       #: rad, initial roll/pitch std (at rest)
     init_yaw_std: float = 0.01        #: rad, initial yaw std (yaw starts at 0)
     init_bias_std: float = 0.01       #: rad/s, initial bias std after a rest start
-    moving_bias_std: float = 0.05     #: rad/s, initial bias std when the start is not at rest
+    moving_bias_std: float = 0.01     #: rad/s, initial bias std when the start is not at rest
 
     def __post_init__(self):
         """Check every value; raise :class:`OrientrackError` naming the bad one."""
@@ -128,6 +128,9 @@ class InitResult:
     bias: np.ndarray  #: (3,) rad/s
     P: np.ndarray     #: (n, n)
     at_rest: bool     #: True if the window was stationary
+    #: (3,) specific force at the first sample, body axes, m/s^2: the window's accel
+    #: averaged in the gyro-strapdown frame (seeds the filter's accel low-pass)
+    accel0: np.ndarray = None
 
 
 def check_imu_arrays(t, gyro, accel):
@@ -180,8 +183,11 @@ def initial_state(t, gyro, accel, params):
         tilt_std = params.init_tilt_std
         bias_std = params.init_bias_std
     else:
+        # moving: average the accel in a frame that turns with the gyro, referred to the
+        # first sample, so vibration and back-and-forth motion cancel (the raw first
+        # samples can be tens of degrees off under vibration)
         bias = np.zeros(3)
-        a0 = a[:min(5, a.shape[0])].mean(axis=0)
+        a0 = strapdown_mean(t[sel], g, a)
         tilt_std = 4 * params.init_tilt_std
         bias_std = params.moving_bias_std
     if np.linalg.norm(a0) == 0:
@@ -193,7 +199,25 @@ def initial_state(t, gyro, accel, params):
         P[3:, 3:] = np.eye(3) * bias_std ** 2
     if not params.estimate_bias:
         bias = bias if at_rest else np.zeros(3)
-    return InitResult(q=q0, bias=bias, P=P, at_rest=at_rest)
+    return InitResult(q=q0, bias=bias, P=P, at_rest=at_rest, accel0=np.array(a0, float))
+
+
+def strapdown_mean(t, gyro, accel):
+    """Mean specific force over a window, in the body axes of its first sample.
+
+    Each sample is rotated back by the gyro integrated from the start (bias ignored:
+    the window is short), so gravity adds up while linear accelerations of a body that
+    goes nowhere, and vibration, average out.
+    """
+    n = t.shape[0]
+    if n < 2:
+        return accel.mean(axis=0)
+    steps = quat.from_rotvec(gyro[:-1] * np.diff(t)[:, None])
+    q = np.empty((n, 4))
+    q[0] = (0.0, 0.0, 0.0, 1.0)
+    for k in range(1, n):
+        q[k] = quat.multiply(q[k - 1], steps[k - 1])
+    return quat.rotate(quat.normalize(q), accel).mean(axis=0)
 
 
 class OrientationUKF:
@@ -232,6 +256,12 @@ class OrientationUKF:
         self.b = np.array(init.bias, dtype=float)
         self.P = np.array(init.P, dtype=float)
         self.aux = np.zeros(K.N_AUX)
+        if init.accel0 is not None and np.linalg.norm(init.accel0) > 0:
+            # start the accel low-pass from the window's average, not from one sample
+            self.aux[K.A_QGYR + 3] = 1.0
+            self.aux[K.A_ACC_LP:K.A_ACC_LP + 3] = init.accel0
+            self.aux[K.A_ACC_INIT] = 1.0
+            self.aux[K.A_ACC_T] = self.params.init_duration   # what the average holds
 
     def reset(self):
         """Forget the state; :meth:`initialise` must be called again."""
