@@ -19,6 +19,7 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 50))
 
 import numpy as np  # noqa: E402
+from _common import collect_diagnostics  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 BIN = os.path.dirname(sys.executable)
@@ -71,7 +72,6 @@ def main():
                     help='run ukf_node with input_reliability:=reliable, input_depth:=100')
     args = ap.parse_args()
     import rclpy
-    from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import Imu
     extra = (['--ros-args', '-p', 'input_reliability:=reliable', '-p', 'input_depth:=100']
              if args.reliable else [])
@@ -80,14 +80,13 @@ def main():
     rclpy.init()
     node = rclpy.create_node('rate_listener')
     lat = []
-    diag = []
 
     def on_imu(m):
         lat.append(time.time() - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
     node.create_subscription(Imu, 'imu/data', on_imu, 100)
-    node.create_subscription(DiagnosticArray, '/diagnostics', diag.append, 10)
+    diags = collect_diagnostics(node)
     end = time.time() + 20
-    while not diag and time.time() < end:
+    while not diags and time.time() < end:
         rclpy.spin_once(node, timeout_sec=0.1)
     pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
                               str(args.seconds)], stdout=subprocess.PIPE, text=True)
@@ -97,11 +96,7 @@ def main():
     while time.time() < end:
         rclpy.spin_once(node, timeout_sec=0.05)
     sent = pub_p.stdout.read().strip()
-    vals = {}
-    for arr in reversed(diag):
-        if arr.status and 'orientation filter' in arr.status[0].name:
-            vals = {kv.key: kv.value for kv in arr.status[0].values}
-            break
+    vals = next((v for name, v in diags.items() if 'orientation filter' in name), {})
     os.killpg(node_p.pid, signal.SIGINT)
     node_p.wait(10)
     n_sent = int(args.rate * args.seconds)

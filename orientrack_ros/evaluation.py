@@ -68,14 +68,7 @@ def read_streams(path, progress=None):
 
 def gyro_only(t, gyro, q0):
     """Integrate the gyro alone from q0 (the seed's comparison curve)."""
-    out = np.empty((t.shape[0], 4))
-    q = np.asarray(q0, dtype=float)
-    out[0] = q
-    steps = quat.from_rotvec(gyro[:-1] * np.diff(t)[:, None])
-    for k in range(1, t.shape[0]):
-        q = quat.multiply(q, steps[k - 1])
-        out[k] = q
-    return quat.normalize(out)
+    return quat.integrate_gyro(t, gyro, q0)
 
 
 @dataclass

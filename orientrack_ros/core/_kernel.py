@@ -232,6 +232,18 @@ def detect(aux, gyro, accel, bias, dt, prm):
     return flags
 
 
+def seed_lowpass(aux, accel, elapsed):
+    """Start the accel low-pass of :func:`lowpass_accel` from an average of ``elapsed`` s.
+
+    ``accel`` (3,) is in the body axes of the next sample, which becomes the strapdown
+    frame's origin.
+    """
+    aux[A_QGYR:A_QGYR + 4] = (0.0, 0.0, 0.0, 1.0)
+    aux[A_ACC_LP:A_ACC_LP + 3] = accel
+    aux[A_ACC_INIT] = 1.0
+    aux[A_ACC_T] = elapsed
+
+
 @njit(cache=True)
 def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     """Low-pass the accelerometer in a frame that turns with the gyro.

@@ -178,6 +178,24 @@ def slerp(p, q, s):
     return multiply(p, from_rotvec(rel * s))
 
 
+def integrate_gyro(t, gyro, q0=(0.0, 0.0, 0.0, 1.0)):
+    """Orientations (N, 4) from q0 at t[0], integrating the body rates gyro (N, 3) alone.
+
+    Each step applies the rate of the sample it starts from over the stamp difference.
+    """
+    t = np.asarray(t, dtype=float)
+    out = np.empty((t.shape[0], 4))
+    if t.shape[0] == 0:
+        return out
+    q = np.asarray(q0, dtype=float)
+    out[0] = q
+    steps = from_rotvec(np.asarray(gyro, dtype=float)[:-1] * np.diff(t)[:, None])
+    for k in range(1, t.shape[0]):
+        q = multiply(q, steps[k - 1])
+        out[k] = q
+    return normalize(out)
+
+
 def tilt_from_accel(accel):
     """Orientation (..., 4) with zero yaw whose body-frame 'up' is the measured specific force.
 

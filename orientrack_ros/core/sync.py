@@ -103,10 +103,6 @@ class GapCounter:
         self._pending = 0
         self._age = 0
 
-    def reset(self):
-        """Forget the stream (restart, time jump)."""
-        self.__init__(self.quantile, self.hold, self._steps.maxlen)
-
     def add(self, dt):
         """Account for one stamp step dt > 0 (s); return the samples newly judged lost."""
         confirmed = 0

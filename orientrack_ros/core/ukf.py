@@ -209,15 +209,7 @@ def strapdown_mean(t, gyro, accel):
     the window is short), so gravity adds up while linear accelerations of a body that
     goes nowhere, and vibration, average out.
     """
-    n = t.shape[0]
-    if n < 2:
-        return accel.mean(axis=0)
-    steps = quat.from_rotvec(gyro[:-1] * np.diff(t)[:, None])
-    q = np.empty((n, 4))
-    q[0] = (0.0, 0.0, 0.0, 1.0)
-    for k in range(1, n):
-        q[k] = quat.multiply(q[k - 1], steps[k - 1])
-    return quat.rotate(quat.normalize(q), accel).mean(axis=0)
+    return quat.rotate(quat.integrate_gyro(t, gyro), accel).mean(axis=0)
 
 
 class OrientationUKF:
@@ -257,11 +249,8 @@ class OrientationUKF:
         self.P = np.array(init.P, dtype=float)
         self.aux = np.zeros(K.N_AUX)
         if init.accel0 is not None and np.linalg.norm(init.accel0) > 0:
-            # start the accel low-pass from the window's average, not from one sample
-            self.aux[K.A_QGYR + 3] = 1.0
-            self.aux[K.A_ACC_LP:K.A_ACC_LP + 3] = init.accel0
-            self.aux[K.A_ACC_INIT] = 1.0
-            self.aux[K.A_ACC_T] = self.params.init_duration   # what the average holds
+            # the accel low-pass starts from the window's average, not from one sample
+            K.seed_lowpass(self.aux, init.accel0, self.params.init_duration)
 
     def reset(self):
         """Forget the state; :meth:`initialise` must be called again."""
