@@ -30,6 +30,8 @@ mosaic_node:
     image_depth: 5
     # QoS reliability of camera/image_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort or reliable (read-only)
     image_reliability: 'auto'
+    # 'raw' (sensor_msgs/Image on camera/image_raw) or 'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on camera/image_raw/compressed) (read-only)
+    image_transport: 'raw'
     # frames waiting for the painter at most; more are dropped (oldest first): a slow mosaic sheds frames instead of lagging [1, 1000]
     max_backlog: 3
     # largest heading correction per frame, rad [0.0, 0.1]
@@ -42,6 +44,8 @@ mosaic_node:
     max_wait: 0.5
     # 'orientation' (QuaternionStamped on orientation) or 'imu' (sensor_msgs/Imu on imu/data) (read-only)
     orientation_source: 'orientation'
+    # JPEG quality of panorama/compressed [1, 100]
+    panorama_jpeg_quality: 90
     # canvas projection: equirectangular, cylindrical (read-only)
     projection: 'equirectangular'
     # panorama publication rate, Hz [0.01, 100.0] (read-only)

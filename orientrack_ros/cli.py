@@ -127,7 +127,7 @@ def cmd_import_ese650(args):
     cal = args.calibration
     s = import_ese650(args.imu, args.output, calibration=cal, hfov_deg=args.hfov,
                       storage=args.storage, overwrite=args.overwrite,
-                      progress=_progress_fn('ese650'))
+                      progress=_progress_fn('ese650'), image_format=args.image_format)
     print(s.text())
     return 0
 
@@ -152,7 +152,7 @@ def cmd_synth(args):
                       camera_rate=args.camera_rate, seed=args.seed,
                       image_size=(args.width, args.height), hfov_deg=args.hfov)
     s = write_synth(args.output, cfg, scene, storage=args.storage, overwrite=args.overwrite,
-                    progress=_progress_fn('synth'))
+                    progress=_progress_fn('synth'), image_format=args.image_format)
     print(s.text())
     return 0
 
@@ -174,6 +174,13 @@ def cmd_convert_bag(args):
     n = convert_bag(args.input, args.output, args.storage, args.overwrite)
     print(f'wrote {args.output} ({args.storage}, {n} messages)')
     return 0
+
+
+def _image_format_arg(p):
+    p.add_argument('--image-format', choices=['raw', 'jpeg', 'png'], default='raw',
+                   help='raw: sensor_msgs/Image on /camera/image_raw (default); jpeg or png: '
+                   'sensor_msgs/CompressedImage on /camera/image_raw/compressed (replay to '
+                   'mosaic_node with image_transport:=compressed)')
 
 
 def _bag_output_args(p):
@@ -235,6 +242,7 @@ def build_parser():
                    help="calibration JSON (orientrack calibrate), or 'datasheet'; default: "
                    'the calibration fitted on the public sets that ships with the package')
     e.add_argument('--hfov', type=float, default=60.0, help='camera horizontal FOV, deg')
+    _image_format_arg(e)
     _bag_output_args(e)
     e.set_defaults(func=cmd_import_ese650)
     b = sub.add_parser('import-broad', help='BROAD trial .mat -> bag',
@@ -259,6 +267,7 @@ def build_parser():
     y.add_argument('--scene', help='equirectangular image to render from (default: '
                    'procedural)')
     y.add_argument('--seed', type=int, default=0)
+    _image_format_arg(y)
     _bag_output_args(y)
     y.set_defaults(func=cmd_synth)
     v = sub.add_parser('convert-bag', help='any bag (ROS 1 too) -> rosbag2 mcap or sqlite3')

@@ -328,3 +328,53 @@ def _image_at(t, rgb):
     m.height, m.width, m.encoding, m.step = rgb.shape[0], rgb.shape[1], 'rgb8', rgb.shape[1] * 3
     m.data = rgb.tobytes()
     return m
+
+
+def test_mosaic_node_survives_corrupt_compressed_images(tmp_path, peer):
+    """image_transport:=compressed: 300 corrupt JPEG/PNG payloads, each a counted drop."""
+    from sensor_msgs.msg import CompressedImage
+    from test_compressed import bad_payloads, compressed, scene_view
+    node = NodeProcess('mosaic_node', ['--ros-args', '-p', 'width:=512', '-p', 'height:=256',
+                                       '-p', 'diagnostics_period:=0.2', '-p',
+                                       'image_reliability:=reliable', '-p', 'image_depth:=1000',
+                                       '-p', 'image_transport:=compressed'],
+                       log_dir=str(tmp_path))
+    d = peer.collect(DiagnosticArray, '/diagnostics')
+    pq = peer.node.create_publisher(QuaternionStamped, 'orientation', RELIABLE)
+    pi = peer.node.create_publisher(CompressedImage, 'camera/image_raw/compressed', QoSProfile(
+        depth=2000, reliability=ReliabilityPolicy.RELIABLE))
+    assert peer.wait_for_subscriber(pi, 60) and peer.wait_for_subscriber(pq), node.output()
+    rng = np.random.default_rng(4)
+    expected = {}
+    t = 9000.0
+    for k in range(300):
+        t += 0.01
+        cases = bad_payloads(rng)
+        kind = list(cases)[rng.integers(len(cases))]
+        data, fmt, reason = cases[kind]
+        m = CompressedImage()
+        m.header.stamp.sec, m.header.stamp.nanosec = int(t), int(round((t % 1) * 1e9))
+        m.format, m.data = fmt, data
+        pi.publish(m)
+        expected[reason] = expected.get(reason, 0) + 1
+        if k % 50 == 0:
+            time.sleep(0.02)
+    want = sum(expected.values())
+    v = peer.wait_for(lambda: diag(d, 'panorama') if int(diag(d, 'panorama').get(
+        'frames_received', 0)) == want else None, 20)
+    assert v, diag(d, 'panorama')
+    for reason, n in expected.items():
+        assert v[f'drops.{reason}'] == str(n), (reason, v)
+    assert int(v['dropped']) == want and node.alive()
+    # and a good JPEG after all that is painted
+    for k in range(40):
+        tq = t + 0.01 * k
+        q = QuaternionStamped()
+        q.header.stamp.sec, q.header.stamp.nanosec = int(tq), int(round((tq % 1) * 1e9))
+        q.quaternion.w = 1.0
+        pq.publish(q)
+        if k == 20:
+            pi.publish(compressed(scene_view(), 'jpeg', 'jpeg', t + 0.1))
+    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 10)
+    assert 'Traceback' not in node.output()
+    assert node.stop() == 0

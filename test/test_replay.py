@@ -181,3 +181,49 @@ def test_round_trip_synthetic_bag(tmp_path, peer):
     assert [stamp_of(m) for m in imu] == want_imu
     assert len(infos) == len(want_img) and infos[0].k[2] == pytest.approx(159.5)
     assert imgs[0].header.frame_id == 'camera_optical' and imgs[0].encoding == 'rgb8'
+
+
+def test_discovery_watch_settles_only_when_everything_known_is_matched():
+    from orientrack_ros.nodes.bag_replay import DiscoveryWatch
+    w = DiscoveryWatch(settle=0.25)
+    assert not w.update(0.0, {'/a': (0, 0)})
+    assert not w.update(1.0, {'/a': (0, 0)})          # nobody seen: never settled
+    assert not w.update(1.1, {'/a': (0, 1)})          # graph knows one, not matched yet
+    assert not w.update(1.5, {'/a': (0, 1)})
+    assert not w.update(1.6, {'/a': (1, 1)})          # matched: the clock starts again
+    assert not w.update(1.8, {'/a': (1, 1)})
+    assert w.update(1.86, {'/a': (1, 1)})
+    assert not w.update(1.9, {'/a': (1, 2)})          # a second one appears
+
+
+def test_subscriber_present_before_the_replay_gets_every_message(tmp_path, peer):
+    """Issue 11: the replay must not publish before discovery matched it.
+
+    10 players (two waves of 5 at once, each on a topic of its own), each started after
+    its subscriber exists; every one must deliver all of its messages.
+    """
+    n = 250                                 # 1 s at 250 Hz, played at rate 4: 1 kHz
+    t = 100.0 + np.arange(n) / 250.0
+    bag = tmp_path / 'imu250'
+    importers.write_bag(bag, t, np.zeros((n, 3)), np.tile([0.0, 0.0, 9.81], (n, 1)))
+    want = [round(float(x), 6) for x in t]
+    for wave in range(2):
+        runs = []
+        for k in range(5):
+            topic = f'/imu/run{wave}{k}'
+            logs = tmp_path / topic[5:]
+            logs.mkdir()
+            got = []
+            sub = peer.node.create_subscription(Imu, topic, got.append, DEEP)
+            node = NodeProcess('bag_replay', [
+                '--ros-args', '-p', f'bag:={bag}', '-p', 'rate:=4.0', '-p', 'clock:=false',
+                '-r', f'/imu/data_raw:={topic}'], log_dir=str(logs))
+            runs.append((topic, got, sub, node))
+            time.sleep(0.2)     # started one after another, as a user would
+        for topic, got, sub, node in runs:
+            assert node.proc.wait(60) == 0, node.output()
+            peer.wait_for(lambda: len(got) >= n, 5)
+            peer.node.destroy_subscription(sub)
+            assert [round(stamp_of(m), 6) for m in got] == want, (
+                f'{topic}: {n - len(got)} of {n} lost\n{node.output()}')
+            assert 'discovery settled' in node.output(), node.output()

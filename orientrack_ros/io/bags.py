@@ -333,6 +333,29 @@ def image_message(types, t, frame_id, rgb):
         is_bigendian=0, step=w * 3, data=rgb.reshape(-1))
 
 
+#: what ``--image-format`` can choose: raw sensor_msgs/Image or a CompressedImage codec
+IMAGE_FORMATS = ('raw', 'jpeg', 'png')
+
+
+def compressed_image_message(types, t, frame_id, rgb, codec='jpeg', quality=90):
+    """sensor_msgs/CompressedImage from an (H, W, 3) uint8 RGB array.
+
+    JPEG (``quality``) or PNG bytes written by OpenCV, ``format`` as image_transport's
+    compressed publisher sets it (``'rgb8; jpeg compressed bgr8'``).
+    """
+    import cv2
+    if codec not in ('jpeg', 'png'):
+        raise BagError(f"codec must be 'jpeg' or 'png', got {codec!r}")
+    bgr = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8)[:, :, ::-1])
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if codec == 'jpeg' else []
+    ok, enc = cv2.imencode('.jpg' if codec == 'jpeg' else '.png', bgr, params)
+    if not ok:
+        raise BagError(f'{codec} encoding of a frame failed')
+    return types['sensor_msgs/msg/CompressedImage'](
+        header=header(types, t, frame_id), format=f'rgb8; {codec} compressed bgr8',
+        data=enc.reshape(-1))
+
+
 def camera_info_message(types, t, frame_id, width, height, fx, fy, cx, cy):
     """sensor_msgs/CameraInfo of an undistorted pinhole camera."""
     roi = types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,

@@ -4,8 +4,9 @@ Every bag has the same layout, which the nodes and ``orientrack evaluate`` expec
 
 * ``/imu/data_raw`` sensor_msgs/Imu (orientation marked absent), frame ``imu_link``;
 * ``/imu/mag`` sensor_msgs/MagneticField, T (when the recording has a magnetometer);
-* ``/camera/image_raw`` sensor_msgs/Image rgb8 and ``/camera/camera_info``, frame
-  ``camera_optical`` (when it has a camera);
+* ``/camera/image_raw`` sensor_msgs/Image rgb8 (or, with ``image_format`` 'jpeg' or
+  'png', ``/camera/image_raw/compressed`` sensor_msgs/CompressedImage) and
+  ``/camera/camera_info``, frame ``camera_optical`` (when it has a camera);
 * ``/ground_truth/orientation`` geometry_msgs/QuaternionStamped, body-to-world, frame
   ``world`` (motion capture; when it has ground truth).
 
@@ -19,12 +20,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.errors import OrientrackError
-from .bags import (BagWriter, camera_info_message, image_message, imu_message,
-                   quaternion_stamped)
+from .bags import (IMAGE_FORMATS, BagWriter, camera_info_message, compressed_image_message,
+                   image_message, imu_message, quaternion_stamped)
 
 IMU_TOPIC = '/imu/data_raw'
 MAG_TOPIC = '/imu/mag'
 IMAGE_TOPIC = '/camera/image_raw'
+COMPRESSED_TOPIC = '/camera/image_raw/compressed'
 INFO_TOPIC = '/camera/camera_info'
 GT_TOPIC = '/ground_truth/orientation'
 IMU_FRAME = 'imu_link'
@@ -61,11 +63,12 @@ def _noop(it, desc=None, total=None):
 
 def write_bag(out, t, gyro, accel, gt_t=None, gt_q=None, cam_t=None, frames=None,
               camera=None, mag=None, storage='mcap', overwrite=False, progress=_noop,
-              gyro_var=0.0, accel_var=0.0):
+              gyro_var=0.0, accel_var=0.0, image_format='raw', jpeg_quality=90):
     """Write one recording in the layout above.
 
     ``frames`` is an iterable of (H, W, 3) uint8 images (may be a generator, rendered
-    on the fly) matching ``cam_t``.
+    on the fly) matching ``cam_t``; ``image_format`` 'raw' writes sensor_msgs/Image,
+    'jpeg' or 'png' sensor_msgs/CompressedImage on ``/camera/image_raw/compressed``.
 
     :returns: :class:`ImportSummary`.
     """
@@ -74,6 +77,10 @@ def write_bag(out, t, gyro, accel, gt_t=None, gt_q=None, cam_t=None, frames=None
         raise OrientrackError(f't must be (N,) with N >= 2, got {t.shape!r}')
     if np.any(t <= 0):
         raise OrientrackError('stamps must be positive (a zero stamp means "no time" in ROS)')
+    if image_format not in IMAGE_FORMATS:
+        raise OrientrackError(f'image_format must be one of {IMAGE_FORMATS}, got '
+                              f'{image_format!r}')
+    img_topic = IMAGE_TOPIC if image_format == 'raw' else COMPRESSED_TOPIC
     summary = ImportSummary(str(out), duration=float(t[-1] - t[0]))
     with BagWriter(out, storage, overwrite) as w:
         ty = w.types
@@ -87,7 +94,8 @@ def write_bag(out, t, gyro, accel, gt_t=None, gt_q=None, cam_t=None, frames=None
             gt_t, gt_q = np.asarray(gt_t)[ok], np.asarray(gt_q)[ok]
             events.append((gt_t, 1))
         if cam_t is not None:
-            w.add_topic(IMAGE_TOPIC, 'sensor_msgs/msg/Image')
+            w.add_topic(img_topic, 'sensor_msgs/msg/Image' if image_format == 'raw'
+                        else 'sensor_msgs/msg/CompressedImage')
             w.add_topic(INFO_TOPIC, 'sensor_msgs/msg/CameraInfo')
             cam_t = np.asarray(cam_t, dtype=float)
             events.append((cam_t, 2))
@@ -111,7 +119,9 @@ def write_bag(out, t, gyro, accel, gt_t=None, gt_q=None, cam_t=None, frames=None
                 if img.shape[:2] != (camera.height, camera.width):
                     raise OrientrackError(f'frame {i} is {img.shape[1]}x{img.shape[0]}, '
                                           f'camera is {camera.width}x{camera.height}')
-                w.write(IMAGE_TOPIC, _ns(tt), image_message(ty, tt, CAMERA_FRAME, img))
+                w.write(img_topic, _ns(tt), image_message(ty, tt, CAMERA_FRAME, img)
+                        if image_format == 'raw' else compressed_image_message(
+                            ty, tt, CAMERA_FRAME, img, image_format, jpeg_quality))
                 w.write(INFO_TOPIC, _ns(tt), camera_info_message(
                     ty, tt, CAMERA_FRAME, camera.width, camera.height, camera.fx, camera.fy,
                     camera.cx, camera.cy))
@@ -129,7 +139,7 @@ def _mag_message(ty, t, m):
 
 
 def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap',
-                  overwrite=False, progress=_noop):
+                  overwrite=False, progress=_noop, image_format='raw'):
     """ESE 650 ``imuRawN.mat`` (+ ``viconRotN.mat``, ``camN.mat`` when present) -> bag.
 
     :param calibration: :class:`ImuCalibration`, a JSON path, 'datasheet', or None for
@@ -151,7 +161,8 @@ def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap'
         cam = Camera.from_hfov(w, h, hfov_deg)
         frames = (np.ascontiguousarray(rec.cam[..., k]) for k in range(rec.cam.shape[3]))
     s = write_bag(out, rec.t, rec.gyro, rec.accel, rec.gt_t, rec.gt_q, rec.cam_t, frames, cam,
-                  storage=storage, overwrite=overwrite, progress=progress)
+                  storage=storage, overwrite=overwrite, progress=progress,
+                  image_format=image_format)
     if rec.gt_t is not None:
         s.notes.append(f'Vicon clock offset {rec.clock_offset * 1e3:+.1f} ms estimated from '
                        f'the gyro and removed (ground truth moved onto the IMU clock)')
@@ -183,7 +194,7 @@ def import_broad(path, out, start_time=1000.0, storage='mcap', overwrite=False,
 
 
 def write_synth(out, cfg=None, scene=None, storage='mcap', overwrite=False, progress=_noop,
-                t0=1000.0):
+                t0=1000.0, image_format='raw'):
     """Write the built-in synthetic data set (:mod:`orientrack_ros.io.synth`) as a bag.
 
     :param scene: equirectangular (H, W, 3) uint8 image, or None for the procedural one.
@@ -212,7 +223,7 @@ def write_synth(out, cfg=None, scene=None, storage='mcap', overwrite=False, prog
     s = write_bag(out, d['t'], d['gyro'], d['accel'], d['t'][::step], d['q'][::step],
                   ct + t0, frames(), cam, storage=storage, overwrite=overwrite,
                   progress=progress, gyro_var=cfg.gyro_noise ** 2,
-                  accel_var=cfg.accel_noise ** 2)
+                  accel_var=cfg.accel_noise ** 2, image_format=image_format)
     s.notes.append(f'seed {cfg.seed}; IMU {cfg.imu_rate:g} Hz, camera {cfg.camera_rate:g} Hz '
                    f'{w}x{h} (hfov {cfg.hfov_deg:g} deg), stamps start at {t0:g} s')
     return s

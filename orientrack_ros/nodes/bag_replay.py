@@ -21,6 +21,35 @@ from .params import declare, declare_string_list, log_effective, result
 
 NS = 1_000_000_000
 
+#: discovery has settled when what the replay sees of its subscribers stayed the same
+#: this long (s); see :meth:`BagReplay._wait_for_discovery`
+DISCOVERY_SETTLE = 0.25
+
+
+class DiscoveryWatch:
+    """Decides when discovery has settled, from snapshots of what a player sees.
+
+    A snapshot per played topic is ``(matched, known)``: subscriptions matched with our
+    publisher, and compatible subscriptions the ROS graph knows of. Discovery has settled
+    when some subscriber is matched, every known one is matched, and the snapshot stayed
+    the same for ``settle`` seconds. Pure logic (times are passed in) so it is testable.
+    """
+
+    def __init__(self, settle=DISCOVERY_SETTLE):
+        self.settle = settle
+        self._last = None
+        self._since = None
+
+    def update(self, now, snapshot):
+        """Feed one snapshot ``{topic: (matched, known)}`` at time ``now``; True if settled."""
+        snapshot = dict(snapshot)
+        if snapshot != self._last:
+            self._last, self._since = snapshot, now
+            return False
+        matched = sum(m for m, _ in snapshot.values())
+        complete = all(m >= k for m, k in snapshot.values())
+        return matched > 0 and complete and now - self._since >= self.settle
+
 
 def recorded_qos(info, reliability='', depth=0):
     """Choose the QoS of a replayed topic.
@@ -57,7 +86,8 @@ class BagReplay(Node):
     Parameters: ``bag`` (path), ``rate`` (dynamic), ``loop``, ``start_offset``,
     ``duration``, ``delay``, ``start_paused``, ``topics``, ``exclude_topics``,
     ``clock``/``clock_rate``, ``qos_reliability``/``qos_depth`` overrides,
-    ``wait_for_subscribers``/``wait_timeout``. Services ``~/pause``, ``~/resume``,
+    ``wait_for_subscribers``/``wait_timeout``, ``wait_for_discovery``. Services
+    ``~/pause``, ``~/resume``,
     ``~/toggle_paused``, ``~/is_paused``, ``~/play_next`` (std_srvs/Trigger).
     """
 
@@ -91,6 +121,10 @@ class BagReplay(Node):
             self, 'wait_for_subscribers', 'topics that must have a subscriber before playing')
         self.wait_timeout = declare(self, 'wait_timeout', 10.0, 'longest wait for those '
                                     'subscribers, s', 0.0, 3600.0, read_only=True)
+        self.wait_discovery = declare(
+            self, 'wait_for_discovery', 3.5, 'longest wait before playing for discovery to '
+            'settle (every subscriber the graph knows matched, no change for '
+            f'{DISCOVERY_SETTLE:g} s), s (0: play at once)', 0.0, 60.0, read_only=True)
         self.progress_period = declare(self, 'progress_period', 5.0, 'progress log period, s',
                                        0.1, 3600.0, read_only=True)
         if rel not in ('', 'reliable', 'best_effort'):
@@ -103,6 +137,7 @@ class BagReplay(Node):
             raise SystemExit(str(e)) from None
         self.drops = DropCounter(self.get_logger())
         self.pubs = {}
+        self._pub_qos = {}
         for name in self.selected:
             info = self.bag.topics[name]
             cls = message_class(info.msgtype)
@@ -116,6 +151,7 @@ class BagReplay(Node):
                 continue
             prof = recorded_qos(info, rel, depth)
             self.pubs[name] = self.create_publisher(cls, name, prof)
+            self._pub_qos[name] = prof
             self.get_logger().info(f'{name} [{info.msgtype}] {info.count} messages, '
                                    f'{qos.describe(prof)}')
         if not self.pubs:
@@ -151,7 +187,7 @@ class BagReplay(Node):
             self.create_service(Trigger, srv, cb)
         log_effective(self, ['bag', 'rate', 'loop', 'start_offset', 'duration', 'delay',
                              'start_paused', 'topics', 'exclude_topics', 'clock',
-                             'clock_rate', 'qos_reliability', 'qos_depth'])
+                             'clock_rate', 'qos_reliability', 'qos_depth', 'wait_for_discovery'])
         self.get_logger().info(
             f'{self.bag.kind} bag {path!r}: {self.bag.duration:.3f} s, playing '
             f'{len(self.pubs)} topic(s){" (paused)" if paused else ""}')
@@ -217,6 +253,7 @@ class BagReplay(Node):
     def _run(self):
         try:
             self._wait_for_subscribers()
+            self._wait_for_discovery()
             if self.delay > 0:
                 time.sleep(self.delay)
             while True:
@@ -247,12 +284,69 @@ class BagReplay(Node):
         end = time.monotonic() + self.wait_timeout
         while time.monotonic() < end and not self._stopping:
             if all(self.pubs[w].get_subscription_count() > 0 for w in self.wait_topics):
-                time.sleep(0.2)  # let discovery finish on the subscriber's side too
-                return
+                return      # _wait_for_discovery lets the rest of discovery settle
+            self._reanchor(self.start_ns)   # /clock holds the start while waiting
             self._publish_clock()
             time.sleep(0.02)
         self.get_logger().warning(f'no subscriber on {self.wait_topics} after '
                                   f'{self.wait_timeout:g} s: playing anyway')
+
+    def _discovery_snapshot(self):
+        """``{topic: (matched, known)}`` for every publisher (see DiscoveryWatch)."""
+        from rclpy.qos import QoSCompatibility, qos_check_compatible
+        pubs = dict(self.pubs)
+        if self.pub_clock is not None:
+            pubs['/clock'] = self.pub_clock
+        out = {}
+        for name, pub in pubs.items():
+            mine = self._pub_qos.get(name, qos.CLOCK)
+            known = sum(1 for i in self.get_subscriptions_info_by_topic(name)
+                        if qos_check_compatible(mine, i.qos_profile)[0]
+                        != QoSCompatibility.ERROR)
+            out[name] = (pub.get_subscription_count(), known)
+        return out
+
+    def _wait_for_discovery(self):
+        """Wait (at most ``wait_for_discovery`` s) until discovery has settled.
+
+        Publishing at once loses the first messages to subscribers that exist already:
+        DDS matches them with a new publisher only some time after it appears (on a
+        loaded machine, over 0.5 s), and a volatile publisher's messages before that are
+        gone. Waiting for the matched count to equal what the graph knows and stay
+        unchanged also gives the subscriber's side time to match us (a reliable reader
+        then fetches what it missed from the publisher's history; a best-effort one
+        cannot). With no subscriber at all it waits the whole bound.
+        """
+        if self.wait_discovery <= 0:
+            return
+        t0 = time.monotonic()
+        end = t0 + self.wait_discovery
+        watch = DiscoveryWatch()
+        snap = {}
+        while not self._stopping:
+            now = time.monotonic()
+            snap = self._discovery_snapshot()
+            if watch.update(now, snap):
+                self.get_logger().info(
+                    f'discovery settled after {now - t0:.2f} s: '
+                    f'{self._describe_matches(snap)}')
+                return
+            if now >= end:
+                break
+            self._reanchor(self.start_ns)   # /clock holds the start while waiting
+            self._publish_clock()
+            time.sleep(0.02)
+        if not self._stopping:
+            self.get_logger().info(f'playing after waiting {self.wait_discovery:g} s for '
+                                   f'discovery: {self._describe_matches(snap)}')
+
+    @staticmethod
+    def _describe_matches(snap):
+        subs = {n: m for n, (m, _k) in snap.items() if m}
+        if not subs:
+            return 'no subscriber'
+        return ', '.join(f'{n}: {m} subscriber{"s" if m > 1 else ""}'
+                         for n, m in subs.items())
 
     def _play_once(self):
         with self._cond:

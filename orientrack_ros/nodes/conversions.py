@@ -159,3 +159,119 @@ def camera_info_intrinsics(msg):
     if len(k) != 9 or k[0] <= 0 or k[4] <= 0:
         return None
     return int(msg.width), int(msg.height), float(k[0]), float(k[4]), float(k[2]), float(k[5])
+
+
+#: largest decoded image accepted from a compressed payload (its header is read first, so a
+#: small payload that claims a huge image is dropped before any memory is allocated)
+MAX_DECODED_PIXELS = 64 * 1024 * 1024
+
+#: codecs of image_transport's ``compressed`` plugin (and of drivers that set only these)
+CODECS = ('jpeg', 'png')
+
+
+def compressed_codec(fmt):
+    """Codec of a sensor_msgs/CompressedImage ``format``: 'jpeg', 'png' or '' (sniff).
+
+    Accepts image_transport's ``'<encoding>; <codec> compressed <encoding>'`` and the bare
+    ``'jpeg'``, ``'jpg'``, ``'png'`` (any case) that many drivers send.
+
+    :raises BadImage: ``unsupported_format`` (compressedDepth, 16-bit, another codec).
+    """
+    text = fmt.strip().lower()
+    if not text:
+        return ''
+    head, _, tail = text.partition(';')
+    spec = tail.strip() if tail else head
+    words = spec.replace('compressed', ' ').split()
+    codec = words[0] if words else ''
+    codec = 'jpeg' if codec == 'jpg' else codec
+    target = words[1] if len(words) > 1 else ''
+    if codec not in CODECS or (target and target not in ENCODINGS):
+        raise BadImage('unsupported_format', f'format {fmt!r}: only 8-bit jpeg and png '
+                       f'(image_transport compressed) are decoded')
+    return codec
+
+
+def _declared_size(data):
+    """(width, height) from a PNG or JPEG header, or None when it holds neither."""
+    import struct
+    if data[:8] == b'\x89PNG\r\n\x1a\n' and len(data) >= 24:
+        w, h = struct.unpack('>II', data[16:24])
+        return int(w), int(h)
+    if data[:2] != b'\xff\xd8':
+        return None
+    i = 2
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        seg = struct.unpack('>H', data[i + 2:i + 4])[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack('>HH', data[i + 5:i + 9])
+            return int(w), int(h)
+        i += 2 + seg
+    return None
+
+
+def compressed_to_rgb(msg):
+    """(h, w, 3) uint8 RGB array of a sensor_msgs/CompressedImage (JPEG or PNG, OpenCV).
+
+    :raises BadImage: ``unsupported_format``, ``empty_payload``, ``not_an_image`` (neither
+        a PNG nor a JPEG header), ``codec_mismatch`` (a PNG in a jpeg message or the
+        reverse), ``image_too_large``, ``undecodable`` (corrupt or truncated data),
+        ``unsupported_depth`` (16-bit).
+    """
+    import cv2
+    codec = compressed_codec(msg.format)
+    data = msg.data
+    buf = (data.view(np.uint8) if isinstance(data, np.ndarray)
+           else np.frombuffer(bytes(data), dtype=np.uint8))
+    if buf.size == 0:
+        raise BadImage('empty_payload', 'data is empty')
+    head = bytes(buf[:65536])
+    found = 'png' if head[:4] == b'\x89PNG' else 'jpeg' if head[:2] == b'\xff\xd8' else None
+    if found is None:
+        raise BadImage('not_an_image', f'{buf.size} bytes that start with neither a PNG nor '
+                       f'a JPEG signature (format {msg.format!r})')
+    if codec and found != codec:
+        raise BadImage('codec_mismatch', f'format says {codec}, data is {found}')
+    size = _declared_size(head)
+    if size is not None and (size[0] * size[1] > MAX_DECODED_PIXELS or 0 in size):
+        raise BadImage('image_too_large' if 0 not in size else 'zero_size',
+                       f'header says {size[0]}x{size[1]}')
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise BadImage('undecodable', f'{found} data of {buf.size} bytes cannot be decoded '
+                       f'(corrupt or truncated)')
+    if img.dtype != np.uint8:
+        raise BadImage('unsupported_depth', f'decoded {img.dtype}: only 8-bit images')
+    if img.ndim == 2:
+        return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    if img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(np.repeat(img[:, :, :1], 3, axis=2))
+
+
+def make_compressed_image(stamp, frame_id, rgb, quality=90):
+    """sensor_msgs/CompressedImage, JPEG, from (h, w, 3) uint8 RGB.
+
+    ``format`` is ``'rgb8; jpeg compressed bgr8'``, as image_transport's compressed
+    publisher writes it, so ``image_transport`` republishers and rqt decode it.
+    """
+    import cv2
+    from sensor_msgs.msg import CompressedImage
+    ok, enc = cv2.imencode('.jpg', np.ascontiguousarray(rgb[:, :, ::-1]),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError('JPEG encoding failed')
+    out = CompressedImage()
+    out.header.stamp = stamp
+    out.header.frame_id = frame_id
+    out.format = 'rgb8; jpeg compressed bgr8'
+    out.data = enc.tobytes()
+    return out

@@ -9,7 +9,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import QuaternionStamped
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, Image, Imu
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
@@ -60,8 +60,10 @@ def warm_up(mosaic):
 class MosaicNode(Node):
     """Panorama from ``camera/image_raw`` placed with ``orientation`` (slerped at each stamp).
 
-    Publishes ``panorama`` (rgb8) and ``panorama/coverage`` (mono8, 255 = painted),
-    reliable + transient-local depth 1, at ``publish_rate``. Services ``~/save``
+    Publishes ``panorama`` (rgb8), ``panorama/compressed`` (JPEG) and
+    ``panorama/coverage`` (mono8, 255 = painted), reliable + transient-local depth 1, at
+    ``publish_rate``. ``image_transport:=compressed`` reads sensor_msgs/CompressedImage
+    on ``camera/image_raw/compressed`` instead of ``camera/image_raw``. Services ``~/save``
     (std_srvs/Trigger, writes ``save_path``) and ``~/reset``; ``/diagnostics``.
     """
 
@@ -128,8 +130,17 @@ class MosaicNode(Node):
                           'reliable, then reliable), best_effort or reliable', read_only=True)
         img_depth = declare(self, 'image_depth', 5, 'QoS depth of camera/image_raw', 1, 1000,
                             read_only=True)
+        transport = declare(self, 'image_transport', 'raw', "'raw' (sensor_msgs/Image on "
+                            "camera/image_raw) or 'compressed' (sensor_msgs/CompressedImage, "
+                            'JPEG or PNG, on camera/image_raw/compressed)', read_only=True)
+        self.jpeg_quality = declare(self, 'panorama_jpeg_quality', 90, 'JPEG quality of '
+                                    'panorama/compressed', 1, 100)
         diag_period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics, s',
                               0.05, 3600.0, read_only=True)
+        if transport not in ('raw', 'compressed'):
+            raise SystemExit(f"image_transport must be 'raw' or 'compressed', got "
+                             f'{transport!r}')
+        self._decode = conv.image_to_rgb if transport == 'raw' else conv.compressed_to_rgb
         if self.source not in ('orientation', 'imu'):
             raise SystemExit(f"orientation_source must be 'orientation' or 'imu', got "
                              f'{self.source!r}')
@@ -183,6 +194,7 @@ class MosaicNode(Node):
         latched = qos.LATCHED
         self.pub = self.create_publisher(Image, 'panorama', latched)
         self.pub_cov = self.create_publisher(Image, 'panorama/coverage', latched)
+        self.pub_jpeg = self.create_publisher(CompressedImage, 'panorama/compressed', latched)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
         in_orient = qos.sensor_input('best_effort', 200)
         if self.source == 'imu':
@@ -191,8 +203,10 @@ class MosaicNode(Node):
         else:
             self.sub_q = self.create_subscription(QuaternionStamped, 'orientation',
                                                   self._on_orientation, in_orient)
-        self.sub_img = AdaptiveSubscription(self, Image, 'camera/image_raw', self._on_image,
-                                            img_depth, img_rel)
+        self.sub_img = AdaptiveSubscription(
+            self, *((Image, 'camera/image_raw') if transport == 'raw' else
+                    (CompressedImage, 'camera/image_raw/compressed')),
+            self._on_image, img_depth, img_rel)
         self.sub_info = self.create_subscription(CameraInfo, 'camera/camera_info',
                                                  self._on_info, qos.sensor_input('reliable', 5))
         self.create_service(Trigger, '~/save', self._srv_save)
@@ -209,7 +223,8 @@ class MosaicNode(Node):
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
                              'max_backlog',
                              'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
-                             'save_on_shutdown', 'image_reliability', 'image_depth'])
+                             'save_on_shutdown', 'image_reliability', 'image_depth',
+                             'image_transport', 'panorama_jpeg_quality'])
         self.get_logger().info(
             f'subscribed {self.sub_img.topic_name} ({self.sub_img.describe()}), '
             f'{self.sub_q.topic_name}, {self.sub_info.topic_name}; publishing '
@@ -244,13 +259,15 @@ class MosaicNode(Node):
                 self.smooth = self.mosaic.smooth_sigma = p.value
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
                             'time_jump_threshold', 'reset_canvas_on_time_jump', 'save_path',
-                            'save_on_shutdown', 'max_pending', 'max_backlog'):
+                            'save_on_shutdown', 'max_pending', 'max_backlog',
+                            'panorama_jpeg_quality'):
                 attr = {'time_offset': 'time_offset', 'max_wait': 'max_wait',
                         'hfov_deg': 'hfov', 'use_camera_info': 'use_info',
                         'time_jump_threshold': 'jump_back',
                         'reset_canvas_on_time_jump': 'reset_on_jump',
                         'save_path': 'save_path', 'save_on_shutdown': 'save_on_shutdown',
-                        'max_pending': 'max_pending', 'max_backlog': 'max_backlog'}[p.name]
+                        'max_pending': 'max_pending', 'max_backlog': 'max_backlog',
+                        'panorama_jpeg_quality': 'jpeg_quality'}[p.name]
                 setattr(self, attr, p.value)
                 self._cam = None
             elif p.name in ('fx', 'fy', 'cx', 'cy'):
@@ -353,7 +370,7 @@ class MosaicNode(Node):
         self.frames_in += 1
         self._rate_imgs.append(time.monotonic())
         try:
-            rgb = conv.image_to_rgb(msg)
+            rgb = self._decode(msg)
         except conv.BadImage as e:
             self.drops.drop(e.reason, str(e))
             return
@@ -477,6 +494,8 @@ class MosaicNode(Node):
                 self.pub.publish(conv.make_image(stamp, self.world_frame, img))
                 self.pub_cov.publish(conv.make_image(stamp, self.world_frame,
                                                      np.where(cov, 255, 0).astype(np.uint8)))
+                self.pub_jpeg.publish(conv.make_compressed_image(stamp, self.world_frame, img,
+                                                                 self.jpeg_quality))
                 self.published += 1
             except Exception as e:  # context gone at shutdown, or a bug: say so, go on
                 if not self._stop_render:
@@ -512,7 +531,7 @@ class MosaicNode(Node):
         cov = float(np.count_nonzero(self.mosaic.wsum)) / self.mosaic.wsum.size
         level, message = DiagnosticStatus.OK, 'running'
         if self.frames_in == 0:
-            level, message = DiagnosticStatus.WARN, 'waiting for camera/image_raw'
+            level, message = DiagnosticStatus.WARN, f'waiting for {self.sub_img.topic_name}'
         elif len(self.buffer) == 0:
             level, message = DiagnosticStatus.WARN, 'waiting for orientation'
         elif self.drops.total():
