@@ -8,6 +8,8 @@ ukf_node:
     accel_gate: 0.5
     # noise of the measured gravity direction, rad [0.0001, 3.0]
     accel_noise: 0.1
+    # factor applied to the incoming linear_acceleration (9.80665 for a driver that publishes g) [1e-06, 1000000.0]
+    accel_scale: 1.0
     # accel low-pass time constant in the gyro-strapdown frame, s [0.001, 100.0]
     accel_tau: 3.0
     # gyro bias random walk, rad/s/sqrt(s) [1e-09, 1.0]
@@ -30,6 +32,8 @@ ukf_node:
     gyro_fault_noise: 1.0
     # process noise, rad/sqrt(s) (angle random walk) [1e-06, 10.0]
     gyro_noise: 0.01
+    # factor applied to the incoming angular_velocity (0.0174533 for a driver that publishes deg/s) [1e-06, 1000000.0]
+    gyro_scale: 1.0
     # initial bias std after a rest start, rad/s [1e-06, 10.0]
     init_bias_std: 0.01
     # seconds of input used to initialise (not published) [0.0, 60.0]

@@ -39,11 +39,12 @@ def imu_fields_marked_absent(msg):
     return out
 
 
-def make_imu(msg_in, q, cov_world, gyro_corrected):
+def make_imu(msg_in, q, cov_world, gyro_corrected, accel=None):
     """Build the output sensor_msgs/Imu.
 
-    It has the input's header, accel and accel covariance, our orientation and its
-    covariance (row-major 3x3 about world axes) and the bias-corrected angular velocity.
+    It has the input's header, accel (or ``accel``, the input rescaled) and accel
+    covariance, our orientation and its covariance (row-major 3x3 about world axes) and
+    the bias-corrected angular velocity.
     """
     out = Imu()
     out.header = msg_in.header
@@ -54,7 +55,11 @@ def make_imu(msg_in, q, cov_world, gyro_corrected):
     out.angular_velocity.y = float(gyro_corrected[1])
     out.angular_velocity.z = float(gyro_corrected[2])
     out.angular_velocity_covariance = msg_in.angular_velocity_covariance
-    out.linear_acceleration = msg_in.linear_acceleration
+    if accel is None:
+        out.linear_acceleration = msg_in.linear_acceleration
+    else:
+        out.linear_acceleration.x, out.linear_acceleration.y, out.linear_acceleration.z = (
+            float(v) for v in accel)
     out.linear_acceleration_covariance = msg_in.linear_acceleration_covariance
     return out
 

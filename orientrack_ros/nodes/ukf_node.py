@@ -13,6 +13,7 @@ from std_srvs.srv import Trigger
 from ..core import _kernel as K
 from ..core import quaternion as quat
 from ..core.errors import OrientrackError
+from ..core.input_check import InputCheck
 from ..core.sync import GapCounter
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
@@ -93,6 +94,12 @@ class UkfNode(Node):
                               '(REP-2003 sensor data) or reliable', read_only=True)
         depth = declare(self, 'input_depth', 50, 'QoS depth of imu/data_raw (50 ms at 1 kHz)',
                         1, 10000, read_only=True)
+        self.accel_scale = declare(self, 'accel_scale', 1.0, 'factor applied to the incoming '
+                                   'linear_acceleration (9.80665 for a driver that '
+                                   'publishes g)', 1e-6, 1e6)
+        self.gyro_scale = declare(self, 'gyro_scale', 1.0, 'factor applied to the incoming '
+                                  'angular_velocity (0.0174533 for a driver that publishes '
+                                  'deg/s)', 1e-6, 1e6)
         diag_period = declare(self, 'diagnostics_period', 1.0,
                               'period of /diagnostics, s', 0.05, 3600.0, read_only=True)
         self._params = self._read_ukf_params()
@@ -111,6 +118,8 @@ class UkfNode(Node):
         self._last_frame = None
         self._rate_window = []
         self.gaps = GapCounter(quantile=0.5, hold=20)   # losses upstream of the node
+        self.input_check = InputCheck(gravity=self._params.gravity)   # wrong units
+        self._finding_logged = {}
         self.add_on_set_parameters_callback(self._validate_params)
         self.add_post_set_parameters_callback(self._apply_params)
         self.pub_imu = self.create_publisher(Imu, 'imu/data', qos.OUTPUT)
@@ -126,7 +135,8 @@ class UkfNode(Node):
         self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
-            'min_accel', 'max_gyro', 'input_reliability', 'input_depth', 'diagnostics_period'])
+            'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'input_reliability',
+            'input_depth', 'diagnostics_period'])
         self.get_logger().info(
             f'subscribed {self.sub.topic_name} ({self.sub.describe()}); publishing '
             f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)})')
@@ -164,8 +174,12 @@ class UkfNode(Node):
                 self.min_accel = p.value
             elif p.name == 'max_gyro':
                 self.max_gyro = p.value
+            elif p.name in ('accel_scale', 'gyro_scale'):
+                setattr(self, p.name, p.value)
+                self.input_check.reset()     # judge the stream afresh in the new units
         if names & set(UKF_PARAMS):
             self._params = self._read_ukf_params()
+            self.input_check.gravity = self._params.gravity
             old = self.filter
             self.filter = OrientationUKF(self._params)
             if names & REINIT_PARAMS or not old.initialised:
@@ -215,6 +229,11 @@ class UkfNode(Node):
         if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
             self.drops.drop('non_finite', f'gyro={gyro.tolist()}, accel={accel.tolist()}')
             return
+        if self.gyro_scale != 1.0 or self.accel_scale != 1.0:
+            gyro, accel = gyro * self.gyro_scale, accel * self.accel_scale
+        stamp = conv.stamp_to_sec(msg.header.stamp)
+        if stamp != 0.0:    # before the range checks: gravity removed is a zero vector
+            self.input_check.add(stamp, gyro, accel)
         an = float(np.linalg.norm(accel))
         if an < self.min_accel:
             self.drops.drop('zero_accel', f'|a|={an:.3g} m/s^2')
@@ -222,7 +241,6 @@ class UkfNode(Node):
         if an > self.max_accel or float(np.linalg.norm(gyro)) > self.max_gyro:
             self.drops.drop('absurd_value', f'|a|={an:.3g}, |w|={np.linalg.norm(gyro):.3g}')
             return
-        stamp = conv.stamp_to_sec(msg.header.stamp)
         if stamp == 0.0:
             self.drops.drop('zero_stamp', 'header.stamp is 0: the driver sets no time')
             return
@@ -252,7 +270,7 @@ class UkfNode(Node):
         flags = self.filter.step(dt, gyro, accel)
         self._last_stamp = stamp
         self._count_flags(flags)
-        self._publish(msg, gyro)
+        self._publish(msg, gyro, accel)
 
     def _track_gaps(self, dt):
         """Infer samples lost before the node (DDS, driver) from stamp gaps."""
@@ -300,11 +318,12 @@ class UkfNode(Node):
 
     _prev_flags = 0
 
-    def _publish(self, msg, gyro):
+    def _publish(self, msg, gyro, accel):
         f = self.filter
         q = f.q
         cov = f.covariance_world()
-        self.pub_imu.publish(conv.make_imu(msg, q, cov, gyro - f.b))
+        self.pub_imu.publish(conv.make_imu(msg, q, cov, gyro - f.b,
+                                           None if self.accel_scale == 1.0 else accel))
         self.pub_q.publish(conv.make_quaternion_stamped(msg.header.stamp, self.world_frame, q))
         if self.pub_rpy is not None:
             self.pub_rpy.publish(conv.make_rpy(msg.header.stamp, self.world_frame,
@@ -330,6 +349,13 @@ class UkfNode(Node):
             level, message = DiagnosticStatus.WARN, f'{state}: no input in the last 2 s'
         elif self.drops.total():
             level, message = DiagnosticStatus.WARN, f'{state}, {self.drops.total()} inputs dropped'
+        findings = self.input_check.findings()
+        if findings:     # wrong units: say so first, whatever else is going on
+            level = DiagnosticStatus.WARN
+            message = '; '.join([f.message for f in findings] + [message])
+            self._log_findings(findings)
+        check = self.input_check
+        m, fac = check.rest_accel_magnitude, check.gyro_factor
         values = {
             'state': state,
             'input_rate_hz': f'{rate:.1f}',
@@ -346,6 +372,10 @@ class UkfNode(Node):
             'orientation_std_deg': (np.round(np.degrees(np.sqrt(np.diag(
                 self.filter.P[:3, :3]))), 3).tolist() if self.filter.initialised else 'n/a'),
             **{f'samples.{k}': v for k, v in self.flag_counts.items()},
+            'input_check.rest_accel_magnitude': f'{m:.4g}' if m is not None else 'n/a',
+            'input_check.gyro_factor': f'{fac:.4g}' if fac is not None else 'n/a',
+            **{f'input_check.{k}': v for f in findings for k, v in f.values.items()},
+            'input_check.findings': ', '.join(f.name for f in findings) or 'none',
         }
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
@@ -353,6 +383,14 @@ class UkfNode(Node):
                                              self.get_fully_qualified_name(), level,
                                              message, values)]
         self.pub_diag.publish(arr)
+
+    def _log_findings(self, findings, period=10.0):
+        """One warning per finding at most every ``period`` s."""
+        now = time.monotonic()
+        for f in findings:
+            if now - self._finding_logged.get(f.name, -period) >= period:
+                self._finding_logged[f.name] = now
+                self.get_logger().warning(f'input in the wrong units? {f.message}')
 
 
 def main(args=None):
