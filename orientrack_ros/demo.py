@@ -33,10 +33,15 @@ def ros_env(domain_id=None):
 
 
 def executable(name):
-    """Find an installed console script: beside this Python, else on PATH."""
-    p = os.path.join(os.path.dirname(sys.executable), name)
-    if os.path.exists(p):
-        return p
+    """Find an installed console script: beside this Python, beside the running script.
+
+    The second is colcon's ``lib/orientrack_ros`` (``ros2 run orientrack_ros orientrack
+    demo``), which is not on PATH; then PATH.
+    """
+    for d in (os.path.dirname(sys.executable), os.path.dirname(os.path.abspath(sys.argv[0]))):
+        p = os.path.join(d, name)
+        if os.path.exists(p):
+            return p
     found = shutil.which(name)
     if not found:
         raise OrientrackError(f'{name} is not installed (pip install . or colcon build)')
@@ -126,13 +131,18 @@ def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=
         shutil.rmtree(rec_bag)
     with BagSource(bag) as b:
         span = b.duration
+        # a bag with CompressedImage frames only: the mosaic reads those
+        compressed = ('/camera/image_raw' not in b.topics
+                      and '/camera/image_raw/compressed' in b.topics)
+    img_topic = '/camera/image_raw/compressed' if compressed else '/camera/image_raw'
     timeout = timeout or span / rate + 120.0
     sim = ['-p', 'use_sim_time:=true']
     consumers = ['--ros-args', '-p', 'input_reliability:=reliable', '-p', 'input_depth:=1000']
     mosaic_args = ['-p', f'blend:={blend}', '-p', 'image_reliability:=reliable',
-                   '-p', 'image_depth:=50', '-p', 'publish_rate:=1.0']
+                   '-p', 'image_depth:=50', '-p', 'publish_rate:=1.0',
+                   '-p', f'image_transport:={"compressed" if compressed else "raw"}']
     replay_args = ['-p', f'bag:={os.path.abspath(bag)}', '-p', f'rate:={rate}',
-                   '-p', "wait_for_subscribers:=['/imu/data_raw', '/camera/image_raw']",
+                   '-p', f"wait_for_subscribers:=['/imu/data_raw', '{img_topic}']",
                    '-p', 'wait_timeout:=60.0']
     procs = []
     codes = {}

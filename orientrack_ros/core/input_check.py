@@ -169,7 +169,6 @@ class InputCheck:
         if sxx <= 0 or syy <= 0 or tilt_acc < self.min_tilt or tilt_gyro < self.min_tilt:
             return
         r = sxy / math.sqrt(sxx * syy)
-
         if r < self.min_correlation:
             return
         self._factors.append(sxx / sxy)   # gyro angle per accelerometer angle
