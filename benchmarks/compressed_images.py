@@ -55,10 +55,10 @@ def main():
             f'{s:,} ({raw / s:.0f}x smaller)' for s in sizes) + f' | {enc:.1f} |')
     frame = cv2.resize(rgb[700:1400, 1000:1933], (640, 480), interpolation=cv2.INTER_AREA)
     print(f'\ndecoding one 640x480 frame (compressed_to_rgb, median of {a.repeat}):')
-    for codec, fmt in (('jpeg', 'rgb8; jpeg compressed bgr8'), ('png', 'bgr8; png '
-                                                                      'compressed bgr8')):
+    from sensor_msgs.msg import CompressedImage
+    for codec, fmt in (('jpeg', 'rgb8; jpeg compressed bgr8'),
+                       ('png', 'bgr8; png compressed bgr8')):
         ok, enc = cv2.imencode('.jpg' if codec == 'jpeg' else '.png', frame[:, :, ::-1])
-        from sensor_msgs.msg import CompressedImage
         m = CompressedImage()
         m.format, m.data = fmt, enc.tobytes()
         times = []

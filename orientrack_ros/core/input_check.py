@@ -192,7 +192,7 @@ class InputCheck:
         return float(np.median(self._factors))
 
     def findings(self):
-        """The unit problems the stream shows now (empty list: none)."""
+        """Return the unit problems the stream shows now (empty list: none)."""
         out = []
         m = self.rest_accel_magnitude
         g = self.gravity
