@@ -31,7 +31,7 @@ bag_replay:
     start_paused: false
     # topics to play (empty: all) (default: []) (read-only)
     # topics: []
-    # longest wait before playing for discovery to settle (every subscriber the graph knows matched, no change for 0.25 s), s (0: play at once) [0.0, 60.0] (read-only)
+    # longest wait before playing for discovery to settle (every subscriber the graph knows matched, no change for 0.6 s), s (0: play at once) [0.0, 60.0] (read-only)
     wait_for_discovery: 3.5
     # topics that must have a subscriber before playing (default: []) (read-only)
     # wait_for_subscribers: []

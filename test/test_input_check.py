@@ -171,3 +171,34 @@ def test_ukf_node_scale_parameters_fix_known_units(tmp_path):
     m = r['imu'][-1]      # imu/data carries the rescaled acceleration, in m/s^2
     acc = np.array([m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z])
     assert np.linalg.norm(acc) == pytest.approx(G, rel=0.15)
+
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(DATA, 'bags',
+                                                    'robot_localization_test2.bag')),
+                    reason='robot_localization_test2.bag not present')
+def test_no_warning_when_the_real_bag_is_replayed_to_ukf_node(tmp_path):
+    """bag_replay -> ukf_node, two processes: the real robot IMU raises no unit warning."""
+    bag = os.path.join(DATA, 'bags', 'robot_localization_test2.bag')
+    ukf = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                   '-p', 'input_reliability:=reliable',
+                                   '-p', 'input_depth:=1000'], log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        d = peer.collect(DiagnosticArray, '/diagnostics')
+        assert ukf.wait_for_output('subscribed', 60), ukf.output()
+        player = NodeProcess('bag_replay', [
+            '--ros-args', '-p', f'bag:={bag}', '-p', 'rate:=8.0', '-p', 'clock:=false',
+            '-p', "topics:=['/imu/data']", '-p', "wait_for_subscribers:=['/imu/data']",
+            '-r', '/imu/data:=/imu/data_raw'], log_dir=str(tmp_path))
+        assert player.proc.wait(60) == 0, player.output()
+
+        def values():
+            return diagnostics_values(d, 'orientation filter')
+        assert peer.wait_for(lambda: values().get('received') == '3061', 20), values()
+        v = values()
+        assert v['input_check.findings'] == 'none', v
+        assert float(v['input_check.rest_accel_magnitude']) == pytest.approx(G, rel=0.03)
+    finally:
+        peer.close()
+    assert ukf.stop() == 0
+    assert 'wrong units' not in ukf.output()

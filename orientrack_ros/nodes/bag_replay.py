@@ -22,8 +22,10 @@ from .params import declare, declare_string_list, log_effective, result
 NS = 1_000_000_000
 
 #: discovery has settled when what the replay sees of its subscribers stayed the same
-#: this long (s); see :meth:`BagReplay._wait_for_discovery`
-DISCOVERY_SETTLE = 0.25
+#: this long (s); see :meth:`BagReplay._wait_for_discovery`. Longer than the 0.25 s in
+#: which an ``auto`` subscription (AdaptiveSubscription) replaces itself with a reliable
+#: one after it sees the publisher, so that switch happens before the first message
+DISCOVERY_SETTLE = 0.6
 
 
 class DiscoveryWatch:
