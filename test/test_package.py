@@ -75,11 +75,11 @@ def test_colcon_installed_tool_runs_as_ros2_run_would(colcon_install, tmp_path):
     site = next((colcon_install / 'lib').glob('python3*/site-packages'))
     env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(colcon_install))
     exe = colcon_install / 'lib' / PKG / 'orientrack'
-    r = subprocess.run([str(exe), 'synth', '-o', str(tmp_path / 'bag'), '--duration', '2',
+    r = subprocess.run([str(exe), 'synth', '-o', str(tmp_path / 'bag'), '--duration', '3',
                         '--image-format', 'jpeg'], env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert '/camera/image_raw/compressed: 30' in r.stdout, r.stdout
+    assert '/camera/image_raw/compressed: 45' in r.stdout, r.stdout
 
 
 EXECUTABLES = ('ukf_node', 'bag_replay', 'mosaic_node', 'orientrack', 'recorder',

@@ -222,7 +222,7 @@ def test_subscriber_present_before_the_replay_gets_every_message(tmp_path, peer)
             time.sleep(0.2)     # started one after another, as a user would
         for topic, got, sub, node in runs:
             assert node.proc.wait(60) == 0, node.output()
-            peer.wait_for(lambda: len(got) >= n, 5)
+            peer.wait_for(lambda: len(got) >= n, 30)   # 5 kHz into one Python executor
             peer.node.destroy_subscription(sub)
             assert [round(stamp_of(m), 6) for m in got] == want, (
                 f'{topic}: {n - len(got)} of {n} lost\n{node.output()}')
