@@ -39,6 +39,14 @@ def run_vqf(t, gyro, accel):
     return wxyz_to_xyzw(out['quat6D'])
 
 
+def run_offline_vqf(t, gyro, accel):
+    """VQF offline (forward-backward over the recording, 6D), Laidig & Seel 2023."""
+    from vqf import offlineVQF
+    ts = float(np.median(np.diff(t)))
+    out = offlineVQF(np.ascontiguousarray(gyro), np.ascontiguousarray(accel), None, ts)
+    return wxyz_to_xyzw(out['quat6D'])
+
+
 def run_fusion(t, gyro, accel):
     """x-io Fusion (imufusion), gyro offset correction on, recommended settings."""
     import imufusion
@@ -74,8 +82,16 @@ def run_madgwick(t, gyro, accel):
     return wxyz_to_xyzw(m.Q)
 
 
+def run_ours_smoothed(t, gyro, accel):
+    """orientrack_ros UKF with the backward RTS pass (offline)."""
+    return estimate_orientation(t, gyro, accel, smooth=True)
+
+
 FILTERS = [('orientrack UKF', run_ours), ('VQF', run_vqf), ('Fusion', run_fusion),
            ('Madgwick', run_madgwick)]
+#: peers of the accuracy benchmark: (name, function, offline?)
+PEERS = [('VQF', run_vqf, False), ('Fusion', run_fusion, False),
+         ('Madgwick', run_madgwick, False), ('offlineVQF', run_offline_vqf, True)]
 
 
 def have_data():
@@ -97,6 +113,27 @@ def ese650_recordings(model='scale'):
         rec = load_ese650(p, cal, vicon_path=v)
         gt = rec.ground_truth_at_imu()
         yield os.path.basename(p).replace('.mat', ''), rec, gt, None, False
+
+
+def ese650_after_lock(imu_path, t):
+    """(N,) bool: the samples after the last gyro-lock stretch of an ESE 650 set.
+
+    The lock (all three gyro outputs stuck near [382, 383, 384] counts, see the data
+    README) is found in the raw counts, independently of any filter: samples within one
+    count of those values, joined when less than 30 samples apart. A set without a lock
+    is scored whole. Scoring after the lock with one constant yaw removes the heading
+    that no 6-D filter can know across the lock.
+    """
+    import scipy.io
+    vals = scipy.io.loadmat(imu_path)['vals'].astype(float)
+    near = np.nonzero(np.all(np.abs(vals[3:6].T - [382.0, 383.0, 384.0]) <= 1.0, axis=1))[0]
+    keep = np.ones(t.shape[0], dtype=bool)
+    if near.size:
+        groups = np.split(near, np.nonzero(np.diff(near) >= 30)[0] + 1)
+        ends = [g[-1] for g in groups if g.size >= 20]
+        if ends:
+            keep[:ends[-1] + 1] = False
+    return keep
 
 
 def broad_recordings():

@@ -1,7 +1,8 @@
 """Speed benchmark: batch time per sample, one thread, UKF against ahrs Madgwick.
 
 Run: ``.venv/bin/python benchmarks/speed.py``. Prints microseconds per sample (median of
-repeats) for the compiled UKF, the numpy reference UKF and ahrs Madgwick on the same
+repeats) for the compiled UKF, the compiled UKF + RTS smoother (offline, forward and
+backward passes together), the numpy reference UKF and ahrs Madgwick on the same
 synthetic recording.
 """
 
@@ -35,17 +36,20 @@ def main():
     t, g, a = d['t'], d['gyro'], d['accel']
     n = t.shape[0]
     estimate_orientation(t[:100], g[:100], a[:100])   # compile / load the cache
+    estimate_orientation(t[:100], g[:100], a[:100], smooth=True)
     ukf = per_sample(lambda: estimate_orientation(t, g, a), n, 5)
+    smo = per_sample(lambda: estimate_orientation(t, g, a, smooth=True), n, 5)
     m = 2000
     ref = per_sample(lambda: estimate_orientation(t[:m], g[:m], a[:m], implementation='numpy'),
                      m, 1)
     mad = per_sample(lambda: run_madgwick(t, g, a), n, 3)
     print(f'{n} samples, one thread\n')
-    print('| implementation | us / sample | vs ahrs Madgwick |')
-    print('|---|---|---|')
-    for name, v in (('orientrack UKF (numba)', ukf), ('orientrack UKF (numpy reference)', ref),
-                    ('ahrs Madgwick', mad)):
-        print(f'| {name} | {v * 1e6:.1f} | {v / mad:.2f}x |')
+    print('| implementation | us / sample | vs ahrs Madgwick | vs UKF (numba) |')
+    print('|---|---|---|---|')
+    for name, v in (('orientrack UKF (numba)', ukf),
+                    ('orientrack UKF + RTS smoother (numba)', smo),
+                    ('orientrack UKF (numpy reference)', ref), ('ahrs Madgwick', mad)):
+        print(f'| {name} | {v * 1e6:.1f} | {v / mad:.2f}x | {v / ukf:.2f}x |')
     return 0
 
 

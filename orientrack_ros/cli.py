@@ -47,11 +47,15 @@ def cmd_evaluate(args):
         if e.est_t is None:
             raise OrientrackError(f'{args.estimate!r} has no /orientation or /imu/data')
         est_t, est_q, source = e.est_t, e.est_q, f'{e.est_topic} of {args.estimate}'
-    if args.run or est_t is None:
+    if args.smooth and args.estimate:
+        raise OrientrackError('--smooth runs the smoother here: it cannot score --estimate')
+    if args.run or args.smooth or est_t is None:
         if s.imu_t is None:
             raise OrientrackError(f'{args.bag!r} has no /imu/data_raw to run the filter on')
-        est_q = estimate_orientation(s.imu_t, s.gyro, s.accel)
-        est_t, source = s.imu_t, 'the UKF run here on /imu/data_raw'
+        est_q = estimate_orientation(s.imu_t, s.gyro, s.accel, smooth=args.smooth)
+        est_t = s.imu_t
+        source = ('the UKF and RTS smoother run here on /imu/data_raw' if args.smooth
+                  else 'the UKF run here on /imu/data_raw')
         keep = est_t - est_t[0] >= 1.0    # as the node: the init window is not output
         est_t, est_q = est_t[keep], est_q[keep]
     os.makedirs(args.out, exist_ok=True)
@@ -206,6 +210,9 @@ def build_parser():
     ev.add_argument('--estimate', help='another bag holding the estimate (e.g. from the '
                     'recorder)')
     ev.add_argument('--run', action='store_true', help='run the filter on /imu/data_raw')
+    ev.add_argument('--smooth', action='store_true',
+                    help='run the filter on /imu/data_raw offline: forward UKF, then the '
+                    'backward RTS smoother (implies --run)')
     ev.add_argument('--body-alignment', action='store_true',
                     help='also remove a constant IMU-to-body rotation (BROAD)')
     ev.add_argument('--out', default='out/evaluate', help='plot folder (default out/evaluate)')

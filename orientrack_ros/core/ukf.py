@@ -300,7 +300,7 @@ class OrientationUKF:
 
 
 def estimate_orientation(t, gyro, accel, return_covariance=False, implementation='numba',
-                         return_bias=False, **params):
+                         return_bias=False, smooth=False, **params):
     """Orientation of an IMU over a recording.
 
     :param t: (N,) stamps in s, non-decreasing (equal stamps are skipped).
@@ -310,6 +310,9 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
         the world axes.
     :param implementation: ``'numba'`` or ``'numpy'`` (reference).
     :param return_bias: also return the final (3,) gyro bias estimate.
+    :param smooth: offline: after the causal filter, an unscented Rauch-Tung-Striebel
+        pass backward over the recording (:mod:`._smoother`), so every estimate uses
+        the samples after it too. Covariances are then the smoothed ones.
     :param params: any field of :class:`UKFParams`.
     :returns: (N, 4) body-to-world unit quaternions (x, y, z, w); with
         ``return_covariance`` a tuple ``(q, cov)``; with ``return_bias`` the bias last.
@@ -327,7 +330,9 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
         f = OrientationUKF(prm, implementation)
         f.initialise(init)
         dts = np.diff(t, prepend=t[0])
-        if implementation == 'numba':
+        if smooth:
+            out_q, out_p, bias, _ = _smoothed(dts, gyro, accel, f, implementation)
+        elif implementation == 'numba':
             K.run_batch(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, prm.estimate_bias,
                         out_q, out_p, flags)
         else:
@@ -336,7 +341,8 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
                     flags[k] = f.step(dts[k], gyro[k], accel[k])
                 out_q[k] = f.q
                 out_p[k] = f.P[:3, :3]
-        bias = f.b.copy()
+        if not smooth:
+            bias = f.b.copy()
     else:
         bias = np.zeros(3)
     result = [out_q]
@@ -346,3 +352,45 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
     if return_bias:
         result.append(bias)
     return result[0] if len(result) == 1 else tuple(result)
+
+
+def _smoothed(dts, gyro, accel, f, implementation):
+    """Forward filter from the state of ``f``, then the backward RTS pass.
+
+    :returns: smoothed (N, 4) orientations, (N, 3, 3) body-frame orientation
+        covariances, the (3,) bias at the last sample and the filtered (N, 4)
+        orientations.
+    """
+    from . import _smoother as S
+    n, m = dts.shape[0], f.P.shape[0]
+    fq, fb, fP = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, m, m))
+    flags = np.zeros(n, dtype=np.int64)
+    if implementation == 'numba':
+        S.forward(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, f.params.estimate_bias,
+                  fq, fb, fP, flags)
+        sq, sb, sP = np.empty_like(fq), np.empty_like(fb), np.empty_like(fP)
+        S.backward(dts, gyro, f._prm, fq, fb, fP, flags, sq, sb, sP)
+    else:
+        from .smoother_reference import backward_reference
+        for k in range(n):
+            if dts[k] > 0:
+                flags[k] = f.step(dts[k], gyro[k], accel[k])
+            fq[k], fb[k], fP[k] = f.q, f.b, f.P
+        sq, sb, sP = backward_reference(dts, gyro, f._prm, fq, fb, fP, flags)
+    return sq, sP[:, :3, :3], sb[-1].copy(), fq
+
+
+def filter_and_smooth(t, gyro, accel, **params):
+    """Causal and smoothed orientations (both (N, 4)) of one recording, one forward pass.
+
+    Same inputs as :func:`estimate_orientation`; for benchmarks and evaluations that
+    compare the two.
+    """
+    prm = UKFParams.from_kwargs(**params)
+    t, gyro, accel = check_imu_arrays(t, gyro, accel)
+    if t.shape[0] == 0:
+        return np.empty((0, 4)), np.empty((0, 4))
+    f = OrientationUKF(prm)
+    f.initialise(initial_state(t, gyro, accel, prm))
+    sq, _, _, fq = _smoothed(np.diff(t, prepend=t[0]), gyro, accel, f, 'numba')
+    return fq, sq

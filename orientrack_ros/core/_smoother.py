@@ -1,0 +1,196 @@
+"""Compiled unscented Rauch-Tung-Striebel smoother over a UKF run (numba).
+
+The fast path of ``estimate_orientation(..., smooth=True)``; the numpy implementation in
+:mod:`orientrack_ros.core.smoother_reference` computes the same numbers and the tests
+hold the two to each other.
+
+Forward: :func:`forward` runs :func:`._kernel.ukf_step` (the causal filter, unchanged)
+over the recording and keeps every filtered state ``q_k, b_k, P_k`` and the flag bits.
+
+Backward (:func:`backward`), from the last sample to the first: the prediction of step
+``k`` is computed again from the stored filtered state ``k-1`` exactly as the filter
+made it (:func:`predict`: same sigma points, same frozen-gyro model, same process noise),
+giving the predicted mean ``qm, bm``, covariance ``Pp`` and the smoother gain
+``G = C Pp^-1``. ``C`` is the covariance between the error of state ``k-1`` and the
+predicted error; the sigma points spread ``P + Q dt`` (the filter adds the process
+noise before propagating), so ``C = P (P + Q dt)^-1 sum_j D_j W_j^T / 2n`` with ``D_j``
+the sigma offsets and ``W_j`` the propagated residuals. Then, in the tangent spaces
+(``dtheta`` body frame, right-multiplied, as the filter):
+
+* ``delta = [log(qm^-1 qs_k), bs_k - bm]``, ``dx = G delta``;
+* ``qs_{k-1} = q_{k-1} exp(dx[:3])``, ``bs_{k-1} = b_{k-1} + dx[3:]``;
+* ``Ps_{k-1} = P_{k-1} + G (Ps_k - Pp) G^T``.
+
+Frozen-gyro steps (flag ``F_FROZEN`` of the forward pass) are smoothed with the model
+the filter used there: orientation held, process noise ``gyro_fault_noise``. Their large
+``Q`` makes ``G`` small, so the backward pass does not carry the wrong (frozen) gyro
+dynamics across the stretch; the accelerometer on both sides still anchors roll and
+pitch. Skipped samples (zero stamp step) keep the state of their neighbour.
+"""
+
+import math
+
+import numpy as np
+
+from . import _kernel as K
+from ._kernel import njit
+
+
+@njit(cache=True)
+def forward(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, out_q, out_b, out_P,
+            out_flags):
+    """Run the causal filter; store q (N, 4), bias (N, 3), full P (N, n, n) and flags."""
+    for k in range(dts.shape[0]):
+        if dts[k] > 0.0:
+            out_flags[k] = K.ukf_step(q, b, P, gyro[k], accel[k], dts[k], prm, aux,
+                                      estimate_bias)
+        else:
+            out_flags[k] = 0
+        out_q[k] = q
+        out_b[k] = b
+        out_P[k] = P
+
+
+@njit(cache=True)
+def predict(q, b, P, gyro, dt, prm, frozen, qm, bm, Pp, G):
+    """Redo the filter's prediction from (q, b, P); write qm, bm, Pp and the gain G.
+
+    Same arithmetic as the prediction half of :func:`._kernel.ukf_step`.
+    """
+    n = P.shape[0]
+    if dt > prm[K.P_MAX_DT]:
+        dt = prm[K.P_MAX_DT]
+    qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
+    Pq = P.copy()
+    for i in range(3):
+        Pq[i, i] += qn * qn * dt
+    if n == 6:
+        for i in range(3, 6):
+            Pq[i, i] += prm[K.P_BIAS_NOISE] ** 2 * dt
+    L = np.empty((n, n))
+    if not K.cholesky(Pq, L):
+        for i in range(n):
+            d = max(abs(Pq[i, i]), 1e-12)
+            for j in range(n):
+                Pq[i, j] = 0.0
+            Pq[i, i] = d
+        K.cholesky(Pq, L)
+    m = 2 * n
+    scale = math.sqrt(n)
+    sq = np.empty((m, 4))
+    sb = np.empty((m, 3))
+    D = np.empty((m, n))
+    tmp = np.empty(4)
+    dq = np.empty(4)
+    for j in range(m):
+        col = j % n
+        sgn = 1.0 if j < n else -1.0
+        for i in range(n):
+            D[j, i] = sgn * scale * L[i, col]
+        K.qexp(D[j, 0], D[j, 1], D[j, 2], dq)
+        K.qmul(q, dq, tmp)
+        for i in range(3):
+            sb[j, i] = b[i] + (D[j, 3 + i] if n == 6 else 0.0)
+        if frozen:
+            K.qexp(0.0, 0.0, 0.0, dq)
+        else:
+            K.qexp((gyro[0] - sb[j, 0]) * dt, (gyro[1] - sb[j, 1]) * dt,
+                   (gyro[2] - sb[j, 2]) * dt, dq)
+        K.qmul(tmp, dq, sq[j])
+    if frozen:
+        qm[:] = q
+    else:
+        K.qexp((gyro[0] - b[0]) * dt, (gyro[1] - b[1]) * dt, (gyro[2] - b[2]) * dt, dq)
+        K.qmul(q, dq, qm)
+    E = np.empty((m, 3))
+    qinv = np.empty(4)
+    ebar = np.zeros(3)
+    for _ in range(int(prm[K.P_MAX_ITER])):
+        qinv[0], qinv[1], qinv[2], qinv[3] = -qm[0], -qm[1], -qm[2], qm[3]
+        ebar[:] = 0.0
+        for j in range(m):
+            K.qmul(qinv, sq[j], tmp)
+            K.qlog(tmp, E[j])
+            for i in range(3):
+                ebar[i] += E[j, i] / m
+        K.qexp(ebar[0], ebar[1], ebar[2], dq)
+        K.qmul(qm, dq, tmp)
+        qm[:] = tmp
+        K.qnormalize(qm)
+        if math.sqrt(ebar[0] ** 2 + ebar[1] ** 2 + ebar[2] ** 2) < prm[K.P_MEAN_TOL]:
+            break
+    qinv[0], qinv[1], qinv[2], qinv[3] = -qm[0], -qm[1], -qm[2], qm[3]
+    W = np.empty((m, n))
+    bm[:] = 0.0
+    for j in range(m):
+        for i in range(3):
+            bm[i] += sb[j, i] / m
+    for j in range(m):
+        K.qmul(qinv, sq[j], tmp)
+        K.qlog(tmp, E[j])
+        for i in range(3):
+            W[j, i] = E[j, i]
+        if n == 6:
+            for i in range(3):
+                W[j, 3 + i] = sb[j, i] - bm[i]
+    Cdw = np.zeros((n, n))
+    for r in range(n):
+        for c in range(n):
+            sp = 0.0
+            sc = 0.0
+            for j in range(m):
+                sp += W[j, r] * W[j, c]
+                sc += D[j, r] * W[j, c]
+            Pp[r, c] = sp / m
+            Cdw[r, c] = sc / m
+    # C = P (P + Q)^-1 Cdw, G = C Pp^-1 (Pp, Pq symmetric)
+    C = P @ np.linalg.solve(Pq, Cdw)
+    G[:, :] = np.linalg.solve(Pp, np.ascontiguousarray(C.T)).T
+
+
+@njit(cache=True)
+def backward(dts, gyro, prm, fq, fb, fP, flags, out_q, out_b, out_P):
+    """Smooth the stored forward states; write smoothed q, bias and P (all N)."""
+    N = fq.shape[0]
+    if N == 0:
+        return
+    n = fP.shape[1]
+    out_q[N - 1] = fq[N - 1]
+    out_b[N - 1] = fb[N - 1]
+    out_P[N - 1] = fP[N - 1]
+    qm = np.empty(4)
+    bm = np.empty(3)
+    Pp = np.empty((n, n))
+    G = np.empty((n, n))
+    qinv = np.empty(4)
+    tmp = np.empty(4)
+    e = np.empty(3)
+    delta = np.zeros(n)
+    dq = np.empty(4)
+    for k in range(N - 1, 0, -1):
+        if not dts[k] > 0.0:
+            out_q[k - 1] = out_q[k]
+            out_b[k - 1] = out_b[k]
+            out_P[k - 1] = out_P[k]
+            continue
+        frozen = (flags[k] & K.F_FROZEN) != 0
+        predict(fq[k - 1], fb[k - 1], fP[k - 1], gyro[k], dts[k], prm, frozen, qm, bm, Pp, G)
+        qinv[0], qinv[1], qinv[2], qinv[3] = -qm[0], -qm[1], -qm[2], qm[3]
+        K.qmul(qinv, out_q[k], tmp)
+        K.qlog(tmp, e)
+        for i in range(3):
+            delta[i] = e[i]
+        if n == 6:
+            for i in range(3):
+                delta[3 + i] = out_b[k, i] - bm[i]
+        dx = G @ delta
+        K.qexp(dx[0], dx[1], dx[2], dq)
+        K.qmul(fq[k - 1], dq, tmp)
+        K.qnormalize(tmp)
+        out_q[k - 1] = tmp
+        for i in range(3):
+            out_b[k - 1, i] = fb[k - 1, i] + (dx[3 + i] if n == 6 else 0.0)
+        Ps = fP[k - 1] + G @ (out_P[k] - Pp) @ np.ascontiguousarray(G.T)
+        for r in range(n):
+            for c in range(n):
+                out_P[k - 1, r, c] = 0.5 * (Ps[r, c] + Ps[c, r])

@@ -1,0 +1,113 @@
+"""The offline smoother (estimate_orientation(..., smooth=True)): compiled/reference
+equality, accuracy against the causal filter, frozen-gyro stretches, the API."""
+
+import os
+
+import numpy as np
+import pytest
+from conftest import DATA
+
+from orientrack_ros.core import estimate_orientation
+from orientrack_ros.core.metrics import orientation_errors
+from orientrack_ros.core.ukf import filter_and_smooth
+from orientrack_ros.io.synth import SynthConfig, imu_samples
+
+
+@pytest.fixture(scope='module')
+def synth():
+    return imu_samples(SynthConfig(duration=30.0, imu_rate=200.0, seed=3))
+
+
+def frozen_recording():
+    """20 s moving board whose gyro freezes for 2 s (ESE 650's fault), with ground truth."""
+    d = imu_samples(SynthConfig(duration=20.0, seed=9, translation_m=0.05))
+    g = d['gyro'].copy()
+    i0, i1 = 1200, 1600
+    g[i0:i1] = np.array([0.2, 0.15, 0.14])
+    acc = d['accel'].copy()
+    acc[i0:i1] += np.random.default_rng(0).normal(0, 0.4, (i1 - i0, 3))
+    return d, g, acc, i0, i1
+
+
+def test_compiled_smoother_equals_numpy_reference(synth):
+    d = synth
+    n = 800
+    t, g, a = d['t'][:n], d['gyro'][:n], d['accel'][:n]
+    for kw in ({}, {'estimate_bias': False}):
+        qa, ca = estimate_orientation(t, g, a, smooth=True, return_covariance=True, **kw)
+        qb, cb = estimate_orientation(t, g, a, smooth=True, return_covariance=True,
+                                      implementation='numpy', **kw)
+        np.testing.assert_allclose(qa, qb, atol=1e-10)
+        np.testing.assert_allclose(ca, cb, atol=1e-12)
+    # the frozen-gyro model and skipped (duplicate) stamps take their own branches
+    d2, g2, a2, i0, _ = frozen_recording()
+    sl = slice(i0 - 300, i0 + 200)
+    t2 = d2['t'][sl].copy()
+    t2[100] = t2[99]
+    qa = estimate_orientation(t2, g2[sl], a2[sl], smooth=True)
+    qb = estimate_orientation(t2, g2[sl], a2[sl], smooth=True, implementation='numpy')
+    np.testing.assert_allclose(qa, qb, atol=1e-10)
+    np.testing.assert_array_equal(qa[100], qa[99])
+
+
+def test_smoothing_is_more_accurate_than_the_causal_filter(synth):
+    d = synth
+    fq, sq = filter_and_smooth(d['t'], d['gyro'], d['accel'])
+    np.testing.assert_array_equal(fq, estimate_orientation(d['t'], d['gyro'], d['accel']))
+    np.testing.assert_allclose(sq, estimate_orientation(d['t'], d['gyro'], d['accel'],
+                                                        smooth=True), atol=0)
+    ef, es = orientation_errors(fq, d['q']), orientation_errors(sq, d['q'])
+    assert es.inclination < 0.9 * ef.inclination, (ef, es)
+    assert es.total < ef.total, (ef, es)
+    # the last sample has no future: smoothed = filtered there
+    np.testing.assert_allclose(sq[-1], fq[-1], atol=1e-12)
+    # the smoothed covariance is no larger than the filtered one
+    _, cf = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True)
+    _, cs = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True,
+                                 smooth=True)
+    tr_f, tr_s = np.trace(cf, axis1=1, axis2=2), np.trace(cs, axis1=1, axis2=2)
+    assert np.all(tr_s <= tr_f * (1 + 1e-9))
+    # roll and pitch (world x, y) are where the future accel helps: half the variance
+    tilt_f, tilt_s = cf[:, 0, 0] + cf[:, 1, 1], cs[:, 0, 0] + cs[:, 1, 1]
+    assert np.median(tilt_s / tilt_f) < 0.7
+
+
+def test_frozen_gyro_stretch_is_smoothed_with_the_filter_model_not_the_frozen_rate():
+    d, g, acc, i0, i1 = frozen_recording()
+    fq, sq = filter_and_smooth(d['t'], g, acc)
+    # the frozen rate claims ~0.29 rad/s for 2 s (33 deg): integrating it backward
+    # would tilt the estimate by tens of degrees; the smoother must beat the filter
+    ef = orientation_errors(fq, d['q'], mask=np.arange(len(fq)) >= i0)
+    es = orientation_errors(sq, d['q'], mask=np.arange(len(sq)) >= i0)
+    assert es.inclination < ef.inclination, (ef, es)
+    during = np.zeros(len(fq), bool)
+    during[i0:i1] = True
+    ef, es = (orientation_errors(q, d['q'], mask=during) for q in (fq, sq))
+    assert es.inclination < ef.inclination and es.inclination < 7.0, (ef, es)
+
+
+def test_smoothing_short_and_empty_recordings():
+    assert estimate_orientation(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)),
+                                smooth=True).shape == (0, 4)
+    t = np.arange(3) * 0.01
+    q, b = estimate_orientation(t, np.zeros((3, 3)), np.tile([0, 0, 9.81], (3, 1)),
+                                smooth=True, return_bias=True)
+    assert q.shape == (3, 4) and b.shape == (3,)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
+
+
+ESE = os.path.join(DATA, 'ese650')
+
+
+@pytest.mark.skipif(not os.path.isdir(ESE), reason=f'real data not found at {ESE}')
+def test_real_ese650_smoothed_beats_causal():
+    from orientrack_ros.core.calibration import fit_calibration
+    from orientrack_ros.io.datasets import ese650_fitset, load_ese650
+    fit = [ese650_fitset(f'{ESE}/imu/imuRaw{i}.mat', f'{ESE}/vicon/viconRot{i}.mat')
+           for i in (1, 2, 4, 6)]
+    rec = load_ese650(f'{ESE}/imu/imuRaw5.mat', fit_calibration(fit))   # has a gyro lock
+    gt = rec.ground_truth_at_imu()
+    fq, sq = filter_and_smooth(rec.t, rec.gyro, rec.accel)
+    ef, es = orientation_errors(fq, gt), orientation_errors(sq, gt)
+    assert es.inclination < ef.inclination, (ef, es)
+    assert es.total < 4.0, es
