@@ -25,6 +25,15 @@ def wxyz_to_xyzw(q):
     return q[:, [1, 2, 3, 0]]
 
 
+def sample_time(t):
+    """Mean sampling interval in s, for the peers that take one constant rate.
+
+    The mean, not the median: ESE 650 stamps jitter around a median 4 % shorter than
+    the true mean interval, and a filter integrating with the median turns 4 % too little.
+    """
+    return float((t[-1] - t[0]) / (t.shape[0] - 1))
+
+
 def run_ours(t, gyro, accel):
     """orientrack_ros UKF."""
     return estimate_orientation(t, gyro, accel)
@@ -33,7 +42,7 @@ def run_ours(t, gyro, accel):
 def run_vqf(t, gyro, accel):
     """VQF (online, 6D), Laidig & Seel 2023."""
     from vqf import VQF
-    ts = float(np.median(np.diff(t)))
+    ts = sample_time(t)
     v = VQF(ts)
     out = v.updateBatch(np.ascontiguousarray(gyro), np.ascontiguousarray(accel))
     return wxyz_to_xyzw(out['quat6D'])
@@ -42,7 +51,7 @@ def run_vqf(t, gyro, accel):
 def run_offline_vqf(t, gyro, accel):
     """VQF offline (forward-backward over the recording, 6D), Laidig & Seel 2023."""
     from vqf import offlineVQF
-    ts = float(np.median(np.diff(t)))
+    ts = sample_time(t)
     out = offlineVQF(np.ascontiguousarray(gyro), np.ascontiguousarray(accel), None, ts)
     return wxyz_to_xyzw(out['quat6D'])
 
@@ -50,7 +59,7 @@ def run_offline_vqf(t, gyro, accel):
 def run_fusion(t, gyro, accel):
     """x-io Fusion (imufusion), gyro offset correction on, recommended settings."""
     import imufusion
-    fs = 1.0 / float(np.median(np.diff(t)))
+    fs = 1.0 / sample_time(t)
     ahrs = imufusion.Ahrs()
     s = imufusion.AhrsSettings()
     s.convention = imufusion.CONVENTION_NWU
@@ -77,7 +86,7 @@ def run_fusion(t, gyro, accel):
 def run_madgwick(t, gyro, accel):
     """ahrs Madgwick (pure Python), default IMU gain."""
     from ahrs.filters import Madgwick
-    fs = 1.0 / float(np.median(np.diff(t)))
+    fs = 1.0 / sample_time(t)
     m = Madgwick(gyr=gyro, acc=accel, frequency=fs)
     return wxyz_to_xyzw(m.Q)
 

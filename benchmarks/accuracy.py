@@ -22,7 +22,8 @@ point that is best on all data (optimistic, not evidence).
 
 Errors: RMS total / inclination / heading in degrees, as defined in
 ``orientrack_ros.core.metrics``. Run: ``.venv/bin/python benchmarks/accuracy.py``
-(``--quick``: defaults and peers only, no grid).
+(``--quick``: defaults and peers only, no grid). The smoother's defaults are the
+causal ones with ``SMOOTHER_DEFAULTS`` (``orientrack_ros/core/ukf.py``) applied.
 """
 
 import itertools
@@ -34,13 +35,13 @@ import numpy as np
 from _common import (DATA, PEERS, broad_recordings, ese650_after_lock, ese650_recordings,
                      have_data)
 from orientrack_ros.core.metrics import orientation_errors
-from orientrack_ros.core.ukf import UKFParams, filter_and_smooth
+from orientrack_ros.core.ukf import SMOOTHER_DEFAULTS, UKFParams, filter_and_smooth
 
 #: the grid: the parameters that matter, a few values each (defaults included)
 GRID = {
-    'accel_noise': [0.05, 0.1, 0.2],
-    'accel_tau': [1.5, 3.0, 6.0],
-    'gyro_noise': [0.01, 0.02],
+    'accel_noise': [0.1, 0.2, 0.4],
+    'accel_tau': [0.75, 1.5, 3.0],
+    'gyro_noise': [0.005, 0.01],
 }
 FOLDS = 5
 FAMILIES = ('BROAD', 'ESE 650')
@@ -157,7 +158,9 @@ def main():
                         for r in recs}
     print(f'loaded {len(recs)} recordings, peers run in {time.perf_counter() - t0:.0f} s',
           file=sys.stderr)
-    points = [{}] if quick else grid_points()
+    default = {k: getattr(UKFParams(), k) for k in GRID}
+    smoother_default = {**default, **SMOOTHER_DEFAULTS}
+    points = [default, smoother_default] if quick else grid_points()
     causal, smooth = [], []
     for i, p in enumerate(points):
         c, s = {}, {}
@@ -170,11 +173,11 @@ def main():
               f'{objective(recs, c, peers["VQF"]):.3f} x VQF, smoothed '
               f'{objective(recs, s, peers["offlineVQF"]):.3f} x offlineVQF '
               f'[{time.perf_counter() - t0:.0f} s]', file=sys.stderr)
-    d = points.index({}) if {} in points else points.index(
-        {k: getattr(UKFParams(), k) for k in GRID})
-    columns = [('UKF', causal[d]), ('UKF smoothed', smooth[d])] + [
+    d, ds = points.index(default), points.index(smoother_default)
+    columns = [('UKF', causal[d]), ('UKF smoothed', smooth[ds])] + [
         (n, peers[n]) for n, _, _ in PEERS]
-    print('# Per recording, current defaults; cells: total (inclination/heading), deg RMS')
+    print('# Per recording, current defaults (smoothed: with SMOOTHER_DEFAULTS); '
+          'cells: total (inclination/heading), deg RMS')
     print_tables(recs, columns)
     if quick:
         return 0
@@ -197,7 +200,8 @@ def main():
     rows = [('UKF, defaults (all data)', causal[d]),
             ('UKF, held-out folds', held_c),
             ('UKF, best on all data (optimistic)', causal[best_c]),
-            ('UKF smoothed, defaults (all data)', smooth[d]),
+            ('UKF smoothed, causal defaults (all data)', smooth[d]),
+            ('UKF smoothed, SMOOTHER_DEFAULTS (all data)', smooth[ds]),
             ('UKF smoothed, held-out folds', held_s),
             ('UKF smoothed, best on all data (optimistic)', smooth[best_s])] + [
         (n, peers[n]) for n, _, _ in PEERS]

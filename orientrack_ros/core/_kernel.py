@@ -69,7 +69,8 @@ A_ACC_INIT = 18   # 1 once the accel low-pass is primed
 A_RING = 19       # FROZEN_WINDOW x 6: recent gyro and accel
 FROZEN_WINDOW = 10
 A_ACC_T = A_RING + FROZEN_WINDOW * 6   # s of accel averaged in the low-pass so far
-N_AUX = A_ACC_T + 1
+A_FORCE_FROZEN = A_ACC_T + 1   # set by the offline smoother: judge this sample frozen
+N_AUX = A_FORCE_FROZEN + 1
 
 # flags returned by ukf_step (bit mask)
 F_ACCEL_USED = 1
@@ -229,6 +230,9 @@ def detect(aux, gyro, accel, bias, dt, prm):
                 and math.sqrt(arange2) >= prm[P_FROZEN_RATIO] * explained):
             aux[A_FROZEN] = 1.0
             flags |= F_FROZEN
+    if aux[A_FORCE_FROZEN] != 0.0:
+        aux[A_FROZEN] = 1.0
+        flags |= F_FROZEN
     return flags
 
 

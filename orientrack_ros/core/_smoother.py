@@ -25,7 +25,11 @@ Frozen-gyro steps (flag ``F_FROZEN`` of the forward pass) are smoothed with the 
 the filter used there: orientation held, process noise ``gyro_fault_noise``. Their large
 ``Q`` makes ``G`` small, so the backward pass does not carry the wrong (frozen) gyro
 dynamics across the stretch; the accelerometer on both sides still anchors roll and
-pitch. Skipped samples (zero stamp step) keep the state of their neighbour.
+pitch. The causal detector needs a full window of frozen samples before it fires, so
+it integrates the first samples of each stretch at the frozen rate; offline, when a
+first forward pass finds frozen samples, a second one treats the whole stretches
+(:func:`frozen_stretches`) as frozen from their first sample. Skipped samples (zero
+stamp step) keep the state of their neighbour.
 """
 
 import math
@@ -36,14 +40,34 @@ from . import _kernel as K
 from ._kernel import njit
 
 
+def frozen_stretches(flags):
+    """(N,) bool: the samples of the frozen-gyro stretches the causal detector found.
+
+    The detector flags a sample once its whole window (``FROZEN_WINDOW`` samples) looks
+    frozen, so offline each flagged sample marks the window before it too: the first
+    samples of a stretch, and short gaps in it, that the causal filter integrated.
+    """
+    fr = (np.asarray(flags) & K.F_FROZEN) != 0
+    out = fr.copy()
+    for k in np.nonzero(fr)[0]:
+        out[max(0, k - K.FROZEN_WINDOW + 1):k] = True
+    return out
+
+
 @njit(cache=True)
-def forward(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, out_q, out_b, out_P,
-            out_flags):
-    """Run the causal filter; store q (N, 4), bias (N, 3), full P (N, n, n) and flags."""
+def forward(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, force_frozen, out_q, out_b,
+            out_P, out_flags):
+    """Run the filter; store q (N, 4), bias (N, 3), full P (N, n, n) and flags (N,).
+
+    ``force_frozen`` (N,) bool: samples to treat as frozen-gyro whatever the detector
+    says (:func:`frozen_stretches` of a first pass; all False: the causal filter).
+    """
     for k in range(dts.shape[0]):
         if dts[k] > 0.0:
+            aux[K.A_FORCE_FROZEN] = 1.0 if force_frozen[k] else 0.0
             out_flags[k] = K.ukf_step(q, b, P, gyro[k], accel[k], dts[k], prm, aux,
                                       estimate_bias)
+            aux[K.A_FORCE_FROZEN] = 0.0
         else:
             out_flags[k] = 0
         out_q[k] = q

@@ -299,6 +299,13 @@ class OrientationUKF:
         return R @ self.P[:3, :3] @ R.T
 
 
+#: what the offline smoother changes in :class:`UKFParams` unless the caller sets it:
+#: chosen by cross-validation over recordings (``benchmarks/accuracy.py``; every fold
+#: chose these, the causal filter's held-out scores did not improve with them). With
+#: the future in hand, a slower accel correction and a shorter accel low-pass pay.
+SMOOTHER_DEFAULTS = {'accel_noise': 0.2, 'accel_tau': 1.5}
+
+
 def estimate_orientation(t, gyro, accel, return_covariance=False, implementation='numba',
                          return_bias=False, smooth=False, **params):
     """Orientation of an IMU over a recording.
@@ -312,13 +319,16 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
     :param return_bias: also return the final (3,) gyro bias estimate.
     :param smooth: offline: after the causal filter, an unscented Rauch-Tung-Striebel
         pass backward over the recording (:mod:`._smoother`), so every estimate uses
-        the samples after it too. Covariances are then the smoothed ones.
+        the samples after it too. Covariances are then the smoothed ones. Fields of
+        :data:`SMOOTHER_DEFAULTS` not given in ``params`` take those values.
     :param params: any field of :class:`UKFParams`.
     :returns: (N, 4) body-to-world unit quaternions (x, y, z, w); with
         ``return_covariance`` a tuple ``(q, cov)``; with ``return_bias`` the bias last.
     :raises OrientrackError: bad shapes, non-finite values, decreasing stamps, unknown
         parameters.
     """
+    if smooth:
+        params = {**SMOOTHER_DEFAULTS, **params}
     prm = UKFParams.from_kwargs(**params)
     t, gyro, accel = check_imu_arrays(t, gyro, accel)
     n = t.shape[0]
@@ -358,33 +368,48 @@ def _smoothed(dts, gyro, accel, f, implementation):
     """Forward filter from the state of ``f``, then the backward RTS pass.
 
     :returns: smoothed (N, 4) orientations, (N, 3, 3) body-frame orientation
-        covariances, the (3,) bias at the last sample and the filtered (N, 4)
+        covariances, the (3,) bias at the last sample and the causal filter's (N, 4)
         orientations.
     """
     from . import _smoother as S
     n, m = dts.shape[0], f.P.shape[0]
     fq, fb, fP = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, m, m))
     flags = np.zeros(n, dtype=np.int64)
+    start = (f.q.copy(), f.b.copy(), f.P.copy(), f.aux.copy())
+
+    def run(force):
+        f.q[:], f.b[:], f.P[:], f.aux[:] = start
+        if implementation == 'numba':
+            S.forward(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, f.params.estimate_bias,
+                      force, fq, fb, fP, flags)
+            return
+        for k in range(n):
+            if dts[k] > 0:
+                f.aux[K.A_FORCE_FROZEN] = 1.0 if force[k] else 0.0
+                flags[k] = f.step(dts[k], gyro[k], accel[k])
+                f.aux[K.A_FORCE_FROZEN] = 0.0
+            fq[k], fb[k], fP[k] = f.q, f.b, f.P
+
+    run(np.zeros(n, dtype=np.bool_))
+    causal = fq.copy()
+    if np.any(flags & K.F_FROZEN):
+        # offline the frozen stretches are known from their first sample: run again
+        run(S.frozen_stretches(flags))
     if implementation == 'numba':
-        S.forward(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, f.params.estimate_bias,
-                  fq, fb, fP, flags)
         sq, sb, sP = np.empty_like(fq), np.empty_like(fb), np.empty_like(fP)
         S.backward(dts, gyro, f._prm, fq, fb, fP, flags, sq, sb, sP)
     else:
         from .smoother_reference import backward_reference
-        for k in range(n):
-            if dts[k] > 0:
-                flags[k] = f.step(dts[k], gyro[k], accel[k])
-            fq[k], fb[k], fP[k] = f.q, f.b, f.P
         sq, sb, sP = backward_reference(dts, gyro, f._prm, fq, fb, fP, flags)
-    return sq, sP[:, :3, :3], sb[-1].copy(), fq
+    return sq, sP[:, :3, :3], sb[-1].copy(), causal
 
 
 def filter_and_smooth(t, gyro, accel, **params):
     """Causal and smoothed orientations (both (N, 4)) of one recording, one forward pass.
 
-    Same inputs as :func:`estimate_orientation`; for benchmarks and evaluations that
-    compare the two.
+    Same inputs as :func:`estimate_orientation`, the same parameters for both passes
+    (:data:`SMOOTHER_DEFAULTS` not applied); for benchmarks and evaluations that compare
+    the two.
     """
     prm = UKFParams.from_kwargs(**params)
     t, gyro, accel = check_imu_arrays(t, gyro, accel)
