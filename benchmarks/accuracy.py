@@ -22,8 +22,8 @@ point that is best on all data (optimistic, not evidence).
 
 Errors: RMS total / inclination / heading in degrees, as defined in
 ``orientrack_ros.core.metrics``. Run: ``.venv/bin/python benchmarks/accuracy.py``
-(``--quick``: defaults and peers only, no grid). The smoother's defaults are the
-causal ones with ``SMOOTHER_DEFAULTS`` (``orientrack_ros/core/ukf.py``) applied.
+(``--quick``: defaults and peers only, no grid). The smoother runs with the same
+parameters as the causal filter.
 """
 
 import itertools
@@ -35,7 +35,7 @@ import numpy as np
 from _common import (DATA, PEERS, broad_recordings, ese650_after_lock, ese650_recordings,
                      have_data)
 from orientrack_ros.core.metrics import orientation_errors
-from orientrack_ros.core.ukf import SMOOTHER_DEFAULTS, UKFParams, filter_and_smooth
+from orientrack_ros.core.ukf import UKFParams, filter_and_smooth
 
 #: the grid: the parameters that matter, a few values each (defaults included)
 GRID = {
@@ -159,8 +159,7 @@ def main():
     print(f'loaded {len(recs)} recordings, peers run in {time.perf_counter() - t0:.0f} s',
           file=sys.stderr)
     default = {k: getattr(UKFParams(), k) for k in GRID}
-    smoother_default = {**default, **SMOOTHER_DEFAULTS}
-    points = [default, smoother_default] if quick else grid_points()
+    points = [default] if quick else grid_points()
     causal, smooth = [], []
     for i, p in enumerate(points):
         c, s = {}, {}
@@ -173,11 +172,10 @@ def main():
               f'{objective(recs, c, peers["VQF"]):.3f} x VQF, smoothed '
               f'{objective(recs, s, peers["offlineVQF"]):.3f} x offlineVQF '
               f'[{time.perf_counter() - t0:.0f} s]', file=sys.stderr)
-    d, ds = points.index(default), points.index(smoother_default)
-    columns = [('UKF', causal[d]), ('UKF smoothed', smooth[ds])] + [
+    d = points.index(default)
+    columns = [('UKF', causal[d]), ('UKF smoothed', smooth[d])] + [
         (n, peers[n]) for n, _, _ in PEERS]
-    print('# Per recording, current defaults (smoothed: with SMOOTHER_DEFAULTS); '
-          'cells: total (inclination/heading), deg RMS')
+    print('# Per recording, current defaults; cells: total (inclination/heading), deg RMS')
     print_tables(recs, columns)
     if quick:
         return 0
@@ -200,8 +198,7 @@ def main():
     rows = [('UKF, defaults (all data)', causal[d]),
             ('UKF, held-out folds', held_c),
             ('UKF, best on all data (optimistic)', causal[best_c]),
-            ('UKF smoothed, causal defaults (all data)', smooth[d]),
-            ('UKF smoothed, SMOOTHER_DEFAULTS (all data)', smooth[ds]),
+            ('UKF smoothed, defaults (all data)', smooth[d]),
             ('UKF smoothed, held-out folds', held_s),
             ('UKF smoothed, best on all data (optimistic)', smooth[best_s])] + [
         (n, peers[n]) for n, _, _ in PEERS]
@@ -233,11 +230,12 @@ def main():
         best = min(summary[n, 'ESE 650', var][0] for n in ('VQF', 'Fusion', 'Madgwick'))
         check(f'causal ESE ({var}) total {e[0]:.2f} <= best of Fusion/VQF/Madgwick '
               f'{best:.2f}', e[0] <= best)
-    for fam, var in variants[:2]:
+    for fam, var in variants:
         s, o = summary[hs, fam, var], summary['offlineVQF', fam, var]
-        check(f'smoothed {fam} {var} total {s[0]:.2f} <= 0.9 x offlineVQF {0.9 * o[0]:.2f}',
+        what = fam + (f' ({var})' if var else '')
+        check(f'smoothed {what} total {s[0]:.2f} <= 0.9 x offlineVQF {0.9 * o[0]:.2f}',
               s[0] <= 0.9 * o[0])
-        check(f'smoothed {fam} {var} inclination {s[1]:.2f} <= offlineVQF {o[1]:.2f}',
+        check(f'smoothed {what} inclination {s[1]:.2f} <= offlineVQF {o[1]:.2f}',
               s[1] <= o[1])
     s = summary[hs, 'ESE 650', 'full']
     check(f'smoothed ESE full recordings total {s[0]:.2f} <= 2.00', s[0] <= 2.0)

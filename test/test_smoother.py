@@ -9,7 +9,7 @@ from conftest import DATA
 
 from orientrack_ros.core import estimate_orientation
 from orientrack_ros.core.metrics import orientation_errors
-from orientrack_ros.core.ukf import SMOOTHER_DEFAULTS, filter_and_smooth
+from orientrack_ros.core.ukf import filter_and_smooth
 from orientrack_ros.io.synth import SynthConfig, imu_samples
 
 
@@ -52,18 +52,17 @@ def test_compiled_smoother_equals_numpy_reference(synth):
 
 def test_smoothing_is_more_accurate_than_the_causal_filter(synth):
     d = synth
-    fq_same, sq = filter_and_smooth(d['t'], d['gyro'], d['accel'], **SMOOTHER_DEFAULTS)
+    fq, sq = filter_and_smooth(d['t'], d['gyro'], d['accel'])
+    np.testing.assert_array_equal(fq, estimate_orientation(d['t'], d['gyro'], d['accel']))
     np.testing.assert_array_equal(sq, estimate_orientation(d['t'], d['gyro'], d['accel'],
                                                            smooth=True))
-    fq = estimate_orientation(d['t'], d['gyro'], d['accel'])     # the causal defaults
     ef, es = orientation_errors(fq, d['q']), orientation_errors(sq, d['q'])
     assert es.inclination < 0.9 * ef.inclination, (ef, es)
     assert es.total < ef.total, (ef, es)
     # the last sample has no future: smoothed = filtered there
-    np.testing.assert_allclose(sq[-1], fq_same[-1], atol=1e-12)
-    # the smoothed covariance is no larger than the filtered one (same parameters)
-    _, cf = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True,
-                                 **SMOOTHER_DEFAULTS)
+    np.testing.assert_allclose(sq[-1], fq[-1], atol=1e-12)
+    # the smoothed covariance is no larger than the filtered one
+    _, cf = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True)
     _, cs = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True,
                                  smooth=True)
     tr_f, tr_s = np.trace(cf, axis1=1, axis2=2), np.trace(cs, axis1=1, axis2=2)

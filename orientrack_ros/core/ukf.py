@@ -299,13 +299,6 @@ class OrientationUKF:
         return R @ self.P[:3, :3] @ R.T
 
 
-#: what the offline smoother changes in :class:`UKFParams` unless the caller sets it:
-#: chosen by cross-validation over recordings (``benchmarks/accuracy.py``; every fold
-#: chose these, the causal filter's held-out scores did not improve with them). With
-#: the future in hand, a slower accel correction and a shorter accel low-pass pay.
-SMOOTHER_DEFAULTS = {'accel_noise': 0.2, 'accel_tau': 1.5}
-
-
 def estimate_orientation(t, gyro, accel, return_covariance=False, implementation='numba',
                          return_bias=False, smooth=False, **params):
     """Orientation of an IMU over a recording.
@@ -319,16 +312,15 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
     :param return_bias: also return the final (3,) gyro bias estimate.
     :param smooth: offline: after the causal filter, an unscented Rauch-Tung-Striebel
         pass backward over the recording (:mod:`._smoother`), so every estimate uses
-        the samples after it too. Covariances are then the smoothed ones. Fields of
-        :data:`SMOOTHER_DEFAULTS` not given in ``params`` take those values.
+        the samples after it too. Covariances are then the smoothed ones. Same
+        parameters as the causal filter (cross-validation found no better set for the
+        smoother: ``benchmarks/accuracy.py``).
     :param params: any field of :class:`UKFParams`.
     :returns: (N, 4) body-to-world unit quaternions (x, y, z, w); with
         ``return_covariance`` a tuple ``(q, cov)``; with ``return_bias`` the bias last.
     :raises OrientrackError: bad shapes, non-finite values, decreasing stamps, unknown
         parameters.
     """
-    if smooth:
-        params = {**SMOOTHER_DEFAULTS, **params}
     prm = UKFParams.from_kwargs(**params)
     t, gyro, accel = check_imu_arrays(t, gyro, accel)
     n = t.shape[0]
@@ -407,9 +399,8 @@ def _smoothed(dts, gyro, accel, f, implementation):
 def filter_and_smooth(t, gyro, accel, **params):
     """Causal and smoothed orientations (both (N, 4)) of one recording, one forward pass.
 
-    Same inputs as :func:`estimate_orientation`, the same parameters for both passes
-    (:data:`SMOOTHER_DEFAULTS` not applied); for benchmarks and evaluations that compare
-    the two.
+    Same inputs as :func:`estimate_orientation`; for benchmarks and evaluations that
+    compare the two.
     """
     prm = UKFParams.from_kwargs(**params)
     t, gyro, accel = check_imu_arrays(t, gyro, accel)
