@@ -42,6 +42,7 @@ def cmd_evaluate(args):
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
     est_t, est_q, source = s.est_t, s.est_q, f'{s.est_topic} recorded in the bag'
+    label = 'orientrack UKF'
     if args.estimate:
         e = read_streams(args.estimate, progress=_progress_fn('evaluate'))
         if e.est_t is None:
@@ -56,13 +57,14 @@ def cmd_evaluate(args):
         est_t = s.imu_t
         source = ('the UKF and RTS smoother run here on /imu/data_raw' if args.smooth
                   else 'the UKF run here on /imu/data_raw')
+        label = 'orientrack UKF + RTS smoother' if args.smooth else label
         keep = est_t - est_t[0] >= 1.0    # as the node: the init window is not output
         est_t, est_q = est_t[keep], est_q[keep]
     os.makedirs(args.out, exist_ok=True)
     plot = os.path.join(args.out, 'orientation.png')
     ev = evaluate(est_t, est_q, s.gt_t, s.gt_q, s.imu_t, s.gyro, s.accel, plot=plot,
                   title=f'{os.path.basename(os.path.abspath(args.bag))}: {source}',
-                  body_alignment=args.body_alignment)
+                  body_alignment=args.body_alignment, label=label)
     print(f'{args.bag}: {ev.n} estimates ({source}) over {ev.span:.1f} s, deg RMS after '
           f'heading alignment{" and body alignment" if args.body_alignment else ""}:\n')
     print(ev.table())

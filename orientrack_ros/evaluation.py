@@ -80,11 +80,12 @@ class Evaluation:
     accel_inclination: Optional[float]
     n: int
     span: float
+    label: str = 'orientrack UKF'   #: name of the scored estimator
 
     def table(self):
         """Markdown table."""
         rows = ['| estimator | total | inclination | heading |', '|---|---|---|---|',
-                f'| orientrack UKF | {self.ukf.total:.2f} | {self.ukf.inclination:.2f} | '
+                f'| {self.label} | {self.ukf.total:.2f} | {self.ukf.inclination:.2f} | '
                 f'{self.ukf.heading:.2f} |']
         if self.gyro_only is not None:
             g = self.gyro_only
@@ -96,10 +97,11 @@ class Evaluation:
 
 
 def evaluate(est_t, est_q, gt_t, gt_q, imu_t=None, gyro=None, accel=None, plot=None,
-             title='', body_alignment=False):
+             title='', body_alignment=False, label='orientrack UKF'):
     """Score an estimate against ground truth; write the orientation plot if ``plot``.
 
-    The estimate is compared at its own stamps (ground truth slerped there).
+    The estimate is compared at its own stamps (ground truth slerped there). ``label``
+    names it in the table and the plot.
     """
     est_t, est_q = np.asarray(est_t, float), quat.normalize(np.asarray(est_q, float))
     if est_t.shape[0] < 2:
@@ -121,9 +123,10 @@ def evaluate(est_t, est_q, gt_t, gt_q, imu_t=None, gyro=None, accel=None, plot=N
             g_rep = orientation_errors(gyr_q, gt, body_alignment=body_alignment)
             acc_q = interpolate_quat(ti, quat.tilt_from_accel(accel[sel]), est_t)
             acc_incl = float(np.sqrt(np.nanmean(np.degrees(error_angles(acc_q, gt)[:, 1]) ** 2)))
-    ev = Evaluation(ukf, g_rep, acc_incl, int(est_t.shape[0]), float(est_t[-1] - est_t[0]))
+    ev = Evaluation(ukf, g_rep, acc_incl, int(est_t.shape[0]), float(est_t[-1] - est_t[0]),
+                    label)
     if plot:
-        plot_orientation(plot, est_t, est_q, gt, ukf, gyr_q, acc_q, title)
+        plot_orientation(plot, est_t, est_q, gt, ukf, gyr_q, acc_q, title, label)
     return ev
 
 
@@ -141,7 +144,8 @@ def _euler_deg(q, ref=None):
     return e
 
 
-def plot_orientation(path, t, q_est, q_gt, rep, q_gyro=None, q_acc=None, title=''):
+def plot_orientation(path, t, q_est, q_gt, rep, q_gyro=None, q_acc=None, title='',
+                     label='orientrack UKF'):
     """Roll, pitch, yaw of ground truth, UKF, gyro only, accel only; error over time."""
     import matplotlib
     matplotlib.use('Agg')
@@ -160,7 +164,7 @@ def plot_orientation(path, t, q_est, q_gt, rep, q_gyro=None, q_acc=None, title='
         if acc is not None and i < 2:
             ax.plot(tt, acc[:, i], color='tab:green', lw=0.7, alpha=0.8,
                     label='accelerometer only')
-        ax.plot(tt, est[:, i], color='tab:blue', lw=1.2, label='orientrack UKF')
+        ax.plot(tt, est[:, i], color='tab:blue', lw=1.2, label=label)
         ax.set_ylabel(f'{names[i]} (deg)')
         ax.grid(alpha=0.3)
     axes[0].legend(loc='upper right', ncol=4, fontsize=8)

@@ -111,3 +111,31 @@ def test_real_ese650_smoothed_beats_causal():
     ef, es = orientation_errors(fq, gt), orientation_errors(sq, gt)
     assert es.inclination < ef.inclination, (ef, es)
     assert es.total < 4.0, es
+
+
+def _cli(*args):
+    import subprocess
+    import sys
+    exe = os.path.join(os.path.dirname(sys.executable), 'orientrack')
+    return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+def _total(out, label):
+    row = [r for r in out.splitlines() if r.startswith(f'| {label} |')]
+    assert row, out
+    return float(row[0].split('|')[2])
+
+
+def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
+    bag = tmp_path / 'synth'
+    r = _cli('synth', '-o', bag, '--duration', 20, '--camera-rate', 1)
+    assert r.returncode == 0, r.stderr
+    causal = _cli('evaluate', bag, '--run', '--out', tmp_path / 'run')
+    smooth = _cli('evaluate', bag, '--smooth', '--out', tmp_path / 'smooth')
+    assert causal.returncode == 0 and smooth.returncode == 0, causal.stderr + smooth.stderr
+    assert 'RTS smoother run here' in smooth.stdout
+    assert (_total(smooth.stdout, 'orientrack UKF + RTS smoother')
+            < _total(causal.stdout, 'orientrack UKF'))
+    assert (tmp_path / 'smooth' / 'orientation.png').stat().st_size > 10000
+    bad = _cli('evaluate', bag, '--smooth', '--estimate', bag, '--out', tmp_path / 'bad')
+    assert bad.returncode == 2 and '--smooth' in bad.stderr
