@@ -38,6 +38,8 @@ def cmd_evaluate(args):
     """Errors and plots of an estimate (recorded or computed here) against ground truth."""
     from .core import estimate_orientation
     from .evaluation import evaluate, read_streams
+    if args.smooth and args.estimate:
+        raise OrientrackError('--smooth runs the smoother here: it cannot score --estimate')
     s = read_streams(args.bag, progress=_progress_fn('evaluate'))
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
@@ -48,8 +50,6 @@ def cmd_evaluate(args):
         if e.est_t is None:
             raise OrientrackError(f'{args.estimate!r} has no /orientation or /imu/data')
         est_t, est_q, source = e.est_t, e.est_q, f'{e.est_topic} of {args.estimate}'
-    if args.smooth and args.estimate:
-        raise OrientrackError('--smooth runs the smoother here: it cannot score --estimate')
     if args.run or args.smooth or est_t is None:
         if s.imu_t is None:
             raise OrientrackError(f'{args.bag!r} has no /imu/data_raw to run the filter on')

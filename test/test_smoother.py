@@ -120,10 +120,10 @@ def _cli(*args):
     return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=600)
 
 
-def _total(out, label):
+def _inclination(out, label):
     row = [r for r in out.splitlines() if r.startswith(f'| {label} |')]
     assert row, out
-    return float(row[0].split('|')[2])
+    return float(row[0].split('|')[3])
 
 
 def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
@@ -134,8 +134,9 @@ def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
     smooth = _cli('evaluate', bag, '--smooth', '--out', tmp_path / 'smooth')
     assert causal.returncode == 0 and smooth.returncode == 0, causal.stderr + smooth.stderr
     assert 'RTS smoother run here' in smooth.stdout
-    assert (_total(smooth.stdout, 'orientrack UKF + RTS smoother')
-            < _total(causal.stdout, 'orientrack UKF'))
+    # the synthetic heading error is the same drift either way; the tilt gains
+    assert (_inclination(smooth.stdout, 'orientrack UKF + RTS smoother')
+            < _inclination(causal.stdout, 'orientrack UKF')), smooth.stdout + causal.stdout
     assert (tmp_path / 'smooth' / 'orientation.png').stat().st_size > 10000
     bad = _cli('evaluate', bag, '--smooth', '--estimate', bag, '--out', tmp_path / 'bad')
     assert bad.returncode == 2 and '--smooth' in bad.stderr
