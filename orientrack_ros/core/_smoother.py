@@ -30,6 +30,11 @@ it integrates the first samples of each stretch at the frozen rate; offline, whe
 first forward pass finds frozen samples, a second one treats the whole stretches
 (:func:`frozen_stretches`) as frozen from their first sample. Skipped samples (zero
 stamp step) keep the state of their neighbour.
+
+numba's cache keys each function on its own file: :func:`forward` and :func:`predict`
+compile the kernel's functions into their cache entries, so after editing
+``_kernel.py`` in a source checkout, delete ``core/__pycache__/_smoother*.nb*`` (an
+install writes every file anew and is not affected).
 """
 
 import math
