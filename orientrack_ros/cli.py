@@ -38,27 +38,33 @@ def cmd_evaluate(args):
     """Errors and plots of an estimate (recorded or computed here) against ground truth."""
     from .core import estimate_orientation
     from .evaluation import evaluate, read_streams
+    if args.smooth and args.estimate:
+        raise OrientrackError('--smooth runs the smoother here: it cannot score --estimate')
     s = read_streams(args.bag, progress=_progress_fn('evaluate'))
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
     est_t, est_q, source = s.est_t, s.est_q, f'{s.est_topic} recorded in the bag'
+    label = 'orientrack UKF'
     if args.estimate:
         e = read_streams(args.estimate, progress=_progress_fn('evaluate'))
         if e.est_t is None:
             raise OrientrackError(f'{args.estimate!r} has no /orientation or /imu/data')
         est_t, est_q, source = e.est_t, e.est_q, f'{e.est_topic} of {args.estimate}'
-    if args.run or est_t is None:
+    if args.run or args.smooth or est_t is None:
         if s.imu_t is None:
             raise OrientrackError(f'{args.bag!r} has no /imu/data_raw to run the filter on')
-        est_q = estimate_orientation(s.imu_t, s.gyro, s.accel)
-        est_t, source = s.imu_t, 'the UKF run here on /imu/data_raw'
+        est_q = estimate_orientation(s.imu_t, s.gyro, s.accel, smooth=args.smooth)
+        est_t = s.imu_t
+        source = ('the UKF and RTS smoother run here on /imu/data_raw' if args.smooth
+                  else 'the UKF run here on /imu/data_raw')
+        label = 'orientrack UKF + RTS smoother' if args.smooth else label
         keep = est_t - est_t[0] >= 1.0    # as the node: the init window is not output
         est_t, est_q = est_t[keep], est_q[keep]
     os.makedirs(args.out, exist_ok=True)
     plot = os.path.join(args.out, 'orientation.png')
     ev = evaluate(est_t, est_q, s.gt_t, s.gt_q, s.imu_t, s.gyro, s.accel, plot=plot,
                   title=f'{os.path.basename(os.path.abspath(args.bag))}: {source}',
-                  body_alignment=args.body_alignment)
+                  body_alignment=args.body_alignment, label=label)
     print(f'{args.bag}: {ev.n} estimates ({source}) over {ev.span:.1f} s, deg RMS after '
           f'heading alignment{" and body alignment" if args.body_alignment else ""}:\n')
     print(ev.table())
@@ -213,6 +219,9 @@ def build_parser():
     ev.add_argument('--estimate', help='another bag holding the estimate (e.g. from the '
                     'recorder)')
     ev.add_argument('--run', action='store_true', help='run the filter on /imu/data_raw')
+    ev.add_argument('--smooth', action='store_true',
+                    help='run the filter on /imu/data_raw offline: forward UKF, then the '
+                    'backward RTS smoother (implies --run)')
     ev.add_argument('--body-alignment', action='store_true',
                     help='also remove a constant IMU-to-body rotation (BROAD)')
     ev.add_argument('--out', default='out/evaluate', help='plot folder (default out/evaluate)')
