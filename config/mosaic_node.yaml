@@ -2,8 +2,8 @@
 #   ros2 run orientrack_ros mosaic_node --ros-args --params-file config/mosaic_node.yaml
 mosaic_node:
   ros__parameters:
-    # blending: overwrite, feather, two_band
-    blend: 'two_band'
+    # blending: overwrite, feather, two_band, seam
+    blend: 'seam'
     # orientation history kept, s [0.1, 3600.0] (read-only)
     buffer_length: 10.0
     # intrinsic cx, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]

@@ -199,11 +199,11 @@ def test_sigterm_saves_the_panorama(mosaic):
 WARM_UP_CHECK = r'''
 import numpy as np
 from numba.core.registry import CPUDispatcher
-from orientrack_ros.core import _kernel, panorama as P, quaternion as quat, ukf
+from orientrack_ros.core import _kernel, blending as B, panorama as P, quaternion as quat, ukf
 from orientrack_ros.nodes.mosaic_node import warm_up
 
 def signatures():
-    return {(m.__name__, n): list(d.signatures) for m in (P, _kernel)
+    return {(m.__name__, n): list(d.signatures) for m in (P, B, _kernel)
             for n, d in vars(m).items() if isinstance(d, CPUDispatcher)}
 
 nodes = [P.Mosaic(2048, 1024, 'equirectangular', b, refine_heading=True) for b in P.BLENDS]
@@ -221,6 +221,7 @@ for m in nodes:
         m.add(view.render(q), q, cam)
     m.render()
 assert nodes[P.BLENDS.index('two_band')].registered > 0   # registration did run
+assert nodes[P.BLENDS.index('seam')].registered > 0
 n = 300
 t = np.arange(n) * 0.005
 gyro = np.tile([0.01, -0.02, 0.3], (n, 1))

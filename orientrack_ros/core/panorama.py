@@ -20,14 +20,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import blending
 from . import quaternion as quat
 from ._kernel import njit, prange
+from .blending import blend_sample
 from .errors import OrientrackError
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 PROJECTIONS = ('equirectangular', 'cylindrical')
-BLENDS = ('overwrite', 'feather', 'two_band')
+BLENDS = ('overwrite', 'feather', 'two_band', 'seam')   # indices: blending's modes
 
 
 @dataclass
@@ -228,16 +230,18 @@ def _bilinear(frame, px, py, k):
 
 @njit(cache=True, nogil=True, parallel=True)
 def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
-           acc, wsum, wta, best, wgt_edge, age, fidx):
+           acc, wsum, wta, best, wgt_edge, age, fidx, key):
     """Inverse-map one frame into the canvas over rows x cols (the footprint).
 
     For each canvas pixel: world ray -> optical ray -> pixel; bilinear sample; weight =
-    distance to the nearest frame border in pixels / wgt_edge (clipped to 1). Modes:
-    0 overwrite, 1 feather (weighted sums), 2 two-band (feather sums + keep the sample of
-    the frame where the pixel is most central). Returns pixels painted.
+    distance to the nearest frame border in pixels / wgt_edge (clipped to 1); centrality
+    = minus the squared distance to the principal point. :func:`blending.blend_sample`
+    accumulates it (``key``: the frame is a key frame). Returns (pixels painted, pixels
+    without a key frame's sample before this frame).
     """
     h, w = frame.shape[0], frame.shape[1]
     n = 0
+    fresh = 0
     for ir in prange(rows.shape[0]):
         r = rows[ir]
         se, ce = sin_el[r], cos_el[r]
@@ -248,25 +252,12 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
                 continue
             wt = min(px, w - 1.0 - px, py, h - 1.0 - py) + 0.5
             wt = min(wt / wgt_edge, 1.0)
+            score = -((px - cx) * (px - cx) + (py - cy) * (py - cy))
             n += 1
-            for k in range(3):
-                v = _bilinear(frame, px, py, k)
-                if mode == 0:
-                    acc[r, c, k] = v
-                else:
-                    acc[r, c, k] += wt * v
-                if mode == 2 and wt > best[r, c]:
-                    wta[r, c, k] = min(255.0, v + 0.5)
-            if mode == 0:
-                wsum[r, c] = 1.0
-            else:
-                wsum[r, c] += wt
-            if mode == 2 and wt > best[r, c]:
-                best[r, c] = wt
-                age[r, c] = fidx
-            elif mode != 2:
-                age[r, c] = fidx
-    return n
+            fresh += blend_sample(_bilinear(frame, px, py, 0), _bilinear(frame, px, py, 1),
+                                  _bilinear(frame, px, py, 2), wt, score, mode, key, r, c,
+                                  acc, wsum, wta, best, age, fidx)
+    return n, fresh
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -288,7 +279,7 @@ def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az
             ws = wsum[r, c]
             if ws <= 0.0 or age[r, c] > max_idx:   # unpainted, or painted too recently
                 canvas[ir, ic] = np.nan
-            elif mode == 2:
+            elif mode >= 2:   # two_band, seam: the sharp mosaic
                 canvas[ir, ic] = (wta[r, c, 0] + wta[r, c, 1] + wta[r, c, 2]) / 3.0
             elif mode == 1:
                 canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (3.0 * ws)
@@ -308,9 +299,13 @@ class Mosaic:
 
     :param width, height: canvas size (default 2048 x 1024).
     :param projection: 'equirectangular' or 'cylindrical'.
-    :param blend: 'overwrite', 'feather' (distance-to-border weighted average) or
+    :param blend: 'overwrite', 'feather' (distance-to-border weighted average),
         'two_band' (low frequencies feathered, high frequencies from the frame where each
-        pixel is most central: hides seams without ghosting).
+        pixel is most central; stripes where dense frames are misregistered) or 'seam'
+        (low frequencies feathered, high frequencies from key frames in coherent
+        regions, cross-faded over ``seam_width`` px at their seams; a frame is a key
+        frame when the one before found ``key_fraction`` of its pixels without one).
+        See :mod:`orientrack_ros.core.blending`.
     :param extrinsic: R_body_optical (3x3); default: camera looks along body +x.
     :param smooth_sigma: Gaussian smoothing of the rendered panorama, px (0: none).
     :param refine_heading: register each frame against the canvas before painting it and
@@ -324,7 +319,8 @@ class Mosaic:
     def __init__(self, width=2048, height=1024, projection='equirectangular',
                  blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=4.0,
                  feather_edge=0.25, refine_heading=False, heading_gain=0.5,
-                 max_heading_step=0.005, heading_deadband=0.0, register_age=15):
+                 max_heading_step=0.005, heading_deadband=0.0, register_age=15,
+                 seam_width=4.0, key_fraction=0.25):
         if blend not in BLENDS:
             raise OrientrackError(f'blend must be one of {BLENDS!r}, got {blend!r}')
         if not (16 <= width <= 32768 and 8 <= height <= 16384):
@@ -340,6 +336,8 @@ class Mosaic:
         self.smooth_sigma = float(smooth_sigma)
         self.band_sigma = float(band_sigma)
         self.feather_edge = float(feather_edge)
+        self.seam_width = float(seam_width)
+        self.key_fraction = float(key_fraction)
         self.refine_heading = bool(refine_heading)
         self.heading_gain = float(heading_gain)
         self.max_heading_step = float(max_heading_step)
@@ -352,16 +350,10 @@ class Mosaic:
 
     def reset(self):
         """Clear the canvas."""
-        h, w = self.height, self.width
-        self.acc = np.zeros((h, w, 3), np.float32)
-        self.wsum = np.zeros((h, w), np.float32)
-        if self.mode == 2:
-            self.wta = np.zeros((h, w, 3), np.float32)
-            self.best = np.zeros((h, w), np.float32)
-        else:   # unused by the kernel in the other modes
-            self.wta = np.zeros((1, 1, 3), np.float32)
-            self.best = np.zeros((1, 1), np.float32)
-        self.age = np.zeros((h, w), np.int32)   #: frame index that last set each pixel
+        self.acc, self.wsum, self.wta, self.best, self.age = blending.canvas_arrays(
+            self.mode, self.height, self.width)
+        self.key_frames = 0           #: frames that set the sharp band (blend 'seam')
+        self._unkeyed_fraction = 1.0  # of the last frame's pixels: no key frame there yet
         self.frames = 0
         self.heading_correction = 0.0   #: rad, world yaw added to every orientation
         self.registered = 0             #: frames whose heading residual was measured
@@ -426,10 +418,16 @@ class Mosaic:
         rows, cols = self.footprint(q, cam)
         m = camera_matrix(q, self.extrinsic)
         edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
-        n = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
-                   rows, cols, self._sin_el, self._cos_el, self._sin_az, self._cos_az,
-                   self.mode, self.acc, self.wsum, self.wta, self.best, edge, self.age,
-                   self.frames)
+        key = self.mode == blending.SEAM and self._unkeyed_fraction >= self.key_fraction
+        n, fresh = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx),
+                          float(cam.cy), rows, cols, self._sin_el, self._cos_el, self._sin_az,
+                          self._cos_az, self.mode, self.acc, self.wsum, self.wta, self.best,
+                          edge, self.age, self.frames, key)
+        if key:
+            self.key_frames += 1
+            self._unkeyed_fraction = 0.0
+        elif n:
+            self._unkeyed_fraction = fresh / n
         self.frames += 1
         return n
 
@@ -506,20 +504,8 @@ class Mosaic:
         """Return the panorama (H, W, 3) uint8 (black where unpainted) and its coverage."""
         import cv2
         cov = self.wsum > 0
-        if self.mode == 2:
-            # two bands: the feathered low-pass plus the high-pass of the sharp mosaic;
-            # low-passes normalised by the coverage so unpainted pixels do not leak in
-            # two 4-channel stacks: OpenCV's pyramid has a fast path for 4 channels
-            fe = np.empty((self.height, self.width, 4), np.float32)
-            sh = np.empty((self.height, self.width, 4), np.float32)
-            _stack_bands(self.acc, self.wsum, self.wta, fe, sh)
-            low_fe = _lowpass(fe, self.band_sigma)
-            low_sh = _lowpass(sh, self.band_sigma)
-            out = np.empty((self.height, self.width, 3), np.uint8)
-            _compose_two_band(low_fe, low_sh, self.wta, cov, out)
-        else:
-            out = np.empty((self.height, self.width, 3), np.uint8)
-            _compose(self.acc, self.wsum, self.mode, out)
+        out = blending.render(self.mode, self.acc, self.wsum, self.wta, self.best, self.age,
+                              self.band_sigma, self.seam_width)
         if self.smooth_sigma > 0:
             cf = cov.astype(np.float32)
             norm = np.maximum(cv2.GaussianBlur(cf, (0, 0), self.smooth_sigma), 1e-6)[..., None]
@@ -528,60 +514,3 @@ class Mosaic:
             out = np.where(cov[..., None], np.clip(img + 0.5, 0, 255), 0).astype(np.uint8)
         return out, cov
 
-
-def _lowpass(img, sigma):
-    """Wide Gaussian-like low-pass: Gaussian pyramid down to ~sigma, then back up."""
-    import cv2
-    levels = max(1, int(round(math.log2(max(sigma, 2.0)))))
-    sizes = []
-    x = img
-    for _ in range(levels):
-        sizes.append((x.shape[1], x.shape[0]))
-        x = cv2.pyrDown(x)
-    for size in reversed(sizes):
-        x = cv2.pyrUp(x, dstsize=size)
-    return x
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _stack_bands(acc, wsum, wta, fe, sh):
-    """Channels to low-pass: feather sums + weights (fe), sharp mosaic + cover (sh)."""
-    for r in prange(acc.shape[0]):
-        for c in range(acc.shape[1]):
-            cv = 1.0 if wsum[r, c] > 0 else 0.0
-            for k in range(3):
-                fe[r, c, k] = acc[r, c, k]
-                sh[r, c, k] = wta[r, c, k] * cv
-            fe[r, c, 3] = wsum[r, c]
-            sh[r, c, 3] = cv
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _compose(acc, wsum, mode, out):
-    """uint8 panorama of the overwrite (mode 0) or feather (mode 1) sums."""
-    for r in prange(acc.shape[0]):
-        for c in range(acc.shape[1]):
-            ws = wsum[r, c]
-            for k in range(3):
-                if ws <= 0.0:
-                    out[r, c, k] = 0
-                else:
-                    v = acc[r, c, k] if mode == 0 else acc[r, c, k] / ws
-                    out[r, c, k] = min(255.0, max(0.0, v + 0.5))
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def _compose_two_band(low_fe, low_sh, wta, cov, out):
-    """uint8 panorama: low band of the feathered mosaic + high band of the sharp one."""
-    for r in prange(wta.shape[0]):
-        for c in range(wta.shape[1]):
-            if not cov[r, c]:
-                out[r, c, 0] = 0
-                out[r, c, 1] = 0
-                out[r, c, 2] = 0
-                continue
-            lw = 1.0 / max(low_fe[r, c, 3], 1e-12)
-            n = 1.0 / max(low_sh[r, c, 3], 1e-6)
-            for k in range(3):
-                v = low_fe[r, c, k] * lw + wta[r, c, k] - low_sh[r, c, k] * n
-                out[r, c, k] = min(255.0, max(0.0, v + 0.5))
