@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from conftest import DATA
 
+from orientrack_ros.core import image_quality as IQ
 from orientrack_ros.core import panorama as P
 from orientrack_ros.core import quaternion as quat
 from orientrack_ros.core.errors import OrientrackError
@@ -117,6 +118,74 @@ def test_wrong_orientation_is_visible_as_error():
         mosaic.add(P.render_view(scene, q, cam), bad, cam)
     img, cov = mosaic.render()
     assert psnr(img, scene, cov) < 22.0
+
+
+def misregistered_pan(scene, cam, n, px_error, seed=0):
+    """A slow pan (n frames over 360 deg, pitch swaying); every other frame's orientation
+    rotated by px_error frame pixels about a random axis. Yields (frame, true q, used q)."""
+    rng = np.random.default_rng(seed)
+    view = P.ViewRenderer(scene, cam)
+    err = px_error * 2 * np.arctan(cam.width / 2 / cam.fx) / cam.width
+    for k in range(n):
+        q = quat.from_euler(np.radians([2 * np.sin(k / 5.0), 15 * np.sin(4 * np.pi * k / n),
+                                        360.0 * k / n]))
+        ax = rng.normal(size=3)
+        ax *= np.sin(err / 2) / np.linalg.norm(ax)
+        yield view.render(q), q, quat.multiply(np.r_[ax, np.cos(err / 2)], q) if k % 2 else q
+
+
+def paint_both(views, blend, cam):
+    """The panorama painted with the true and with the misregistered orientations."""
+    good, bad = P.Mosaic(1024, 512, blend=blend), P.Mosaic(1024, 512, blend=blend)
+    for frame, q, q_bad in views:
+        good.add(frame, q, cam)
+        bad.add(frame, q_bad, cam)
+    (img_good, cov_good), (img_bad, cov_bad) = good.render(), bad.render()
+    return img_good, img_bad, cov_good & cov_bad
+
+
+def test_two_pixel_misregistration_leaves_no_stripes_with_the_seam_blend():
+    # 6 canvas px between frames (a 10 frames/s camera turning 22 deg/s): with 'two_band'
+    # the most central frame changes every few pixels, so alternately misregistered
+    # frames make saw-tooth edges; 'seam' takes the sharp band from key frames in large
+    # regions and cross-fades it at their seams. Scene blurred by 1 px: the residual
+    # then measures edges, not the resampling of pixel noise.
+    import cv2
+    scene = cv2.GaussianBlur(P.procedural_scene(1024, 512, seed=3), (0, 0), 1.0)
+    cam = P.Camera.from_hfov(160, 120, 60.0)
+    views = list(misregistered_pan(scene, cam, 160, 2.0))
+    found = {}
+    for blend in ('two_band', 'feather', 'seam'):
+        good, bad, cov = paint_both(views, blend, cam)
+        # what a misregistration cannot explain by a local shift: stripes, saw-teeth
+        found[blend] = (IQ.unexplained_residual(bad, good, cov).mean(),
+                        IQ.sharpness_ratio(bad, good, cov))
+    assert found['two_band'][0] > 3.0, found      # the measure sees two_band's stripes
+    assert found['feather'][1] < 0.8, found       # and the feather's ghosting
+    assert found['seam'][0] < 3.0, found          # seam: neither stripes...
+    assert found['seam'][1] > 0.8, found          # ...nor ghosting
+
+
+def test_seam_blend_key_frames_follow_coverage_not_frame_rate():
+    scene = P.procedural_scene(1024, 512, seed=3)
+    cam = P.Camera.from_hfov(160, 120, 60.0)
+    view = P.ViewRenderer(scene, cam)
+    keys = []
+    for n in (60, 240):                          # the same pan at 4x the frame rate
+        m = P.Mosaic(1024, 512, blend='seam')
+        for k in range(n):
+            q = quat.from_euler(np.radians([0.0, 0.0, 180.0 * k / n]))
+            m.add(view.render(q), q, cam)
+        keys.append(m.key_frames)
+    assert 6 <= keys[0] <= 20 and abs(keys[1] - keys[0]) <= 0.3 * keys[0], keys
+    # a resting camera adds no key frame
+    q = quat.from_euler([0.0, 0.0, 0.0])
+    before = m.key_frames
+    for _ in range(30):
+        m.add(view.render(q), q, cam)
+    assert m.key_frames == before
+    m.reset()
+    assert m.key_frames == 0
 
 
 def test_bad_arguments_raise_clear_errors():
