@@ -513,4 +513,3 @@ class Mosaic:
                                    self.smooth_sigma) / norm
             out = np.where(cov[..., None], np.clip(img + 0.5, 0, 255), 0).astype(np.uint8)
         return out, cov
-
