@@ -100,7 +100,7 @@ def blend_sample(v0, v1, v2, wt, score, mode, key, r, c, acc, wsum, wta, best, a
 
 
 def render(mode, acc, wsum, wta, best, age, band_sigma=4.0, seam_width=4.0):
-    """The panorama (H, W, 3) uint8 of the canvas arrays (black where unpainted)."""
+    """Compose the panorama (H, W, 3) uint8 of the canvas arrays (black: unpainted)."""
     cov = wsum > 0
     h, w = wsum.shape
     out = np.empty((h, w, 3), np.uint8)
@@ -161,7 +161,7 @@ def lowpass(img, sigma):
 
 @njit(cache=True, nogil=True, parallel=True)
 def _label_interior(best, age, cov, inner):
-    """inner = 0 on label boundaries and unkeyed painted pixels, 1 elsewhere.
+    """Set inner to 0 on label boundaries and unkeyed painted pixels, 1 elsewhere.
 
     Columns wrap (the canvas spans 360 degrees); unpainted pixels are no boundary.
     """
