@@ -108,14 +108,16 @@ def main(argv=None):
     print('| method | median ms/frame | p90 ms | render ms | PSNR vs source (covered px) '
           '| coverage |')
     print('|---|---|---|---|---|---|')
-    for blend, refine in [(b, False) for b in P.BLENDS] + [('seam', True)]:
+    for blend, refine in [(b, False) for b in P.BLENDS] + [('two_band', True),
+                                                            ('seam', True)]:
         ts, tr, m = time_ours(frames, cam, blend, refine)
         img, cov = m.render()
-        name = blend + (' + refine_heading (node default)' if refine else '')
+        name = blend + (' + refine_heading' if refine else '')
+        name += ' (node default)' if refine and blend == 'two_band' else ''
         print(f'| orientrack {name} | {np.median(ts) * 1e3:.2f} | '
               f'{np.percentile(ts, 90) * 1e3:.2f} | {tr * 1e3:.1f} | '
               f'{IQ.psnr(img, ref, cov):.1f} dB | {cov.mean():.2f} |')
-        if blend == 'seam' and refine:
+        if blend == 'two_band' and refine:
             out = os.path.join(HERE, '..', 'out', 'bench')
             os.makedirs(out, exist_ok=True)
             cv2.imwrite(os.path.join(out, 'mosaic_examplepano.png'),

@@ -3,7 +3,7 @@
 mosaic_node:
   ros__parameters:
     # blending: overwrite, feather, two_band, seam
-    blend: 'seam'
+    blend: 'two_band'
     # orientation history kept, s [0.1, 3600.0] (read-only)
     buffer_length: 10.0
     # intrinsic cx, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]

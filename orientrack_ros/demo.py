@@ -112,7 +112,7 @@ def _params(name):
 
 
 def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=None,
-              blend='seam', log=print):
+              blend='two_band', log=print):
     """Replay ``bag`` through the graph, recording its outputs to ``out/output_bag``.
 
     :returns: dict with the recorded bag path, per-node exit codes and log paths.

@@ -118,31 +118,24 @@ def render(mode, acc, wsum, wta, best, age, band_sigma=4.0, seam_width=4.0):
     if mode == TWO_BAND:
         _compose_two_band(low_fe, low_sh, wta, cov, out)
     else:
-        sharp = seam_mask(best, age, cov, seam_width)
-        _compose_seam(low_fe, low_sh, acc, wsum, wta, sharp, out)
+        dist, ramp = seam_mask(best, age, cov, seam_width)
+        _compose_seam(low_fe, low_sh, acc, wsum, wta, dist, ramp, out)
     return out
 
 
 def seam_mask(best, age, cov, seam_width):
-    """(H, W) float32 in [0, 1]: how much of the sharp band to keep (``seam``).
+    """(H, W) uint8 d and the ramp length n: keep d / n of the sharp band (``seam``).
 
-    0 on the label boundaries (pixels whose key frame differs from a 4-neighbour's) and
-    where no key frame painted, rising linearly to 1 at ``seam_width`` + 1 px (city-block
-    distance) from them.
+    d is 0 on the label boundaries (pixels whose key frame differs from a 4-neighbour's)
+    and where no key frame painted, and grows by 1 a pixel (city-block distance) up to
+    n = round(seam_width) + 1 away from them.
     """
-    import cv2
     inner = np.empty(best.shape, np.uint8)
     _label_interior(best, age, cov, inner)
-    # city-block distance to the nearest 0, capped: a few erosions are much cheaper than
-    # cv2.distanceTransform on a 2048 x 1024 canvas (1-2 ms against 35 ms)
-    steps = max(0, int(round(seam_width)))
-    dist = inner.copy()
-    e = inner
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    for _ in range(steps):
-        e = cv2.erode(e, cross)
-        dist += e
-    return dist.astype(np.float32) * np.float32(1.0 / (steps + 1))
+    ramp = max(0, int(round(seam_width))) + 1
+    dist = np.empty(best.shape, np.uint8)
+    _capped_distance(inner, min(ramp, 255), dist)
+    return dist, ramp
 
 
 def lowpass(img, sigma):
@@ -180,6 +173,30 @@ def _label_interior(best, age, cov, inner):
                     or (r > 0 and cov[r - 1, c] and age[r - 1, c] != a)
                     or (r < h - 1 and cov[r + 1, c] and age[r + 1, c] != a)):
                 inner[r, c] = 0
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _capped_distance(inner, cap, dist):
+    """City-block distance from each pixel to the nearest 0 of inner, capped at cap.
+
+    Separable: forward and backward passes along the rows, then along the columns.
+    """
+    h, w = inner.shape
+    for r in prange(h):
+        d = cap
+        for c in range(w):
+            d = 0 if inner[r, c] == 0 else min(d + 1, cap)
+            dist[r, c] = d
+        d = cap
+        for c in range(w - 1, -1, -1):
+            d = min(dist[r, c], d + 1)
+            dist[r, c] = d
+    for r in range(1, h):
+        for c in range(w):
+            dist[r, c] = min(dist[r, c], dist[r - 1, c] + 1)
+    for r in range(h - 2, -1, -1):
+        for c in range(w):
+            dist[r, c] = min(dist[r, c], dist[r + 1, c] + 1)
 
 
 @njit(cache=True, nogil=True, parallel=True)
@@ -227,12 +244,14 @@ def _compose_two_band(low_fe, low_sh, wta, cov, out):
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _compose_seam(low_fe, low_sh, acc, wsum, wta, sharp, out):
+def _compose_seam(low_fe, low_sh, acc, wsum, wta, dist, ramp, out):
     """uint8 panorama: feathered low band + high band of the key frames' labels.
 
-    The high band is ``sharp`` times the key frames' plus ``1 - sharp`` times the
-    feather's, so it is cross-faded across every label boundary.
+    The high band is ``s`` times the key frames' plus ``1 - s`` times the feather's,
+    ``s = dist / ramp``, so it is cross-faded across every label boundary (the feather
+    sums are read only there).
     """
+    inv_ramp = 1.0 / ramp
     for r in prange(wta.shape[0]):
         for c in range(wta.shape[1]):
             ws = wsum[r, c]
@@ -243,10 +262,10 @@ def _compose_seam(low_fe, low_sh, acc, wsum, wta, sharp, out):
                 continue
             lw = 1.0 / max(low_fe[r, c, 3], 1e-12)
             n = 1.0 / max(low_sh[r, c, 3], 1e-6)
-            s = sharp[r, c]
+            s = min(dist[r, c] * inv_ramp, 1.0)
             for k in range(3):
                 low = low_fe[r, c, k] * lw
-                high_key = wta[r, c, k] - low_sh[r, c, k] * n
-                high_fe = acc[r, c, k] / ws - low
-                v = low + s * high_key + (1.0 - s) * high_fe
+                v = low + wta[r, c, k] - low_sh[r, c, k] * n
+                if s < 1.0:
+                    v = s * v + (1.0 - s) * acc[r, c, k] / ws
                 out[r, c, k] = min(255.0, max(0.0, v + 0.5))

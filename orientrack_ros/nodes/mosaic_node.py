@@ -74,7 +74,7 @@ class MosaicNode(Node):
         p['height'] = declare(self, 'height', 1024, 'canvas height, px', 8, 16384, True)
         p['projection'] = declare(self, 'projection', 'equirectangular',
                                   f'canvas projection: {", ".join(PROJECTIONS)}', read_only=True)
-        self.blend = declare(self, 'blend', 'seam', f'blending: {", ".join(BLENDS)}')
+        self.blend = declare(self, 'blend', 'two_band', f'blending: {", ".join(BLENDS)}')
         self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
                               'px (0: none)', 0.0, 50.0)
         refine = declare(self, 'refine_heading', True, 'register each frame against the '
