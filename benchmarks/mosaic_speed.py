@@ -108,8 +108,8 @@ def main(argv=None):
     print('| method | median ms/frame | p90 ms | render ms | PSNR vs source (covered px) '
           '| coverage |')
     print('|---|---|---|---|---|---|')
-    for blend, refine in [(b, False) for b in P.BLENDS] + [('two_band', True),
-                                                            ('seam', True)]:
+    rows = [(b, False) for b in P.BLENDS] + [('two_band', True), ('seam', True)]
+    for blend, refine in rows:
         ts, tr, m = time_ours(frames, cam, blend, refine)
         img, cov = m.render()
         name = blend + (' + refine_heading' if refine else '')
