@@ -2,7 +2,7 @@
 #   ros2 run orientrack_ros mosaic_node --ros-args --params-file config/mosaic_node.yaml
 mosaic_node:
   ros__parameters:
-    # blending: overwrite, feather, two_band
+    # blending: overwrite, feather, two_band, seam
     blend: 'two_band'
     # orientation history kept, s [0.1, 3600.0] (read-only)
     buffer_length: 10.0
