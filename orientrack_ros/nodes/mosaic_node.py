@@ -158,6 +158,8 @@ class MosaicNode(Node):
         # frames lost before the node; a low quantile of the steps as the period: a slow
         # best-effort consumer loses most frames, so most steps span several periods
         self.gaps = GapCounter(quantile=0.1, hold=3, window=100)
+        # orientation samples lost before the node (a lossy link; interpolated over)
+        self.orient_gaps = GapCounter(quantile=0.5, hold=20)
         self.world_frame = 'odom'
         self._cam_info = None
         self._cam = None
@@ -314,8 +316,10 @@ class MosaicNode(Node):
             else:
                 self.drops.drop('orientation_not_newer', f'stamp {t:.6f} <= {newest:.6f}')
                 return
-        if newest is not None and t - newest > 1.0:
-            self.get_logger().info(f'orientation stream resumed after {t - newest:.2f} s')
+        if newest is not None and t > newest:
+            self.orient_gaps.add(t - newest)
+            if t - newest > 1.0:
+                self.get_logger().info(f'orientation stream resumed after {t - newest:.2f} s')
         self.world_frame = msg.header.frame_id or self.world_frame
         with self._lock:
             self.buffer.add(t, q / n)
@@ -530,6 +534,7 @@ class MosaicNode(Node):
             'backlog': len(self.ready),
             'image_rate_hz': f'{rate:.1f}',
             'orientations_received': self.orient_in,
+            'missing_orientations': self.orient_gaps.missing,
             'orientation_buffer': len(self.buffer),
             'resets': self.resets,
             'coverage': f'{cov:.4f}',
