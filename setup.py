@@ -14,6 +14,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob.glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config/multihost', glob.glob('config/multihost/*.yaml')
+         + glob.glob('config/multihost/*.xml')),
         ('share/' + PACKAGE + '/launch', glob.glob('launch/*.launch.py')),
     ],
     package_data={PACKAGE: ['py.typed', 'data/*.json']},

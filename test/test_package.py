@@ -33,6 +33,8 @@ def test_colcon_build_installs_what_ros2_run_needs(colcon_install):
     assert (inst / 'share' / PKG / 'package.xml').is_file()
     for node in ('ukf_node', 'bag_replay', 'mosaic_node'):
         assert (inst / 'share' / PKG / 'config' / f'{node}.yaml').is_file()
+    for f in ('robot.yaml', 'station.yaml', 'fastdds_robot.xml'):
+        assert (inst / 'share' / PKG / 'config' / 'multihost' / f).is_file(), f
     assert (inst / 'share' / PKG / 'launch' / 'orientrack.launch.py').is_file()
 
 
@@ -93,9 +95,11 @@ def test_launch_file_parses_and_names_what_exists():
         assert re.search(rf"'{e} = orientrack_ros\.", setup), e
     yamls = {c.value for c in ast.walk(tree) if isinstance(c, ast.Constant)
              and isinstance(c.value, str) and c.value.endswith('.yaml')}
-    assert yamls == {f'{e}.yaml' for e in exes}
+    multihost = {'robot.yaml', 'station.yaml'}   # profile:=multihost_robot|_station
+    assert yamls == {f'{e}.yaml' for e in exes} | multihost
     for y in yamls:
-        assert os.path.isfile(os.path.join(ROOT, 'config', y))
+        sub = ['multihost'] if y in multihost else []
+        assert os.path.isfile(os.path.join(ROOT, 'config', *sub, y))
     fn = [f for f in tree.body if isinstance(f, ast.FunctionDef)]
     assert [f.name for f in fn] == ['generate_launch_description']
 
