@@ -36,6 +36,18 @@ def multihost_config(name):
     return c
 
 
+def paced_profile(path, mbit_s, period_ms=10):
+    """Write ``fastdds_robot.xml`` with the camera paced to ``mbit_s``; return its path."""
+    import re
+    text = open(multihost_config('fastdds_robot.xml')).read()
+    per = max(1500, int(mbit_s * 1e6 / 8 * period_ms / 1e3))
+    text = re.sub(r'<max_bytes_per_period>\d+<', f'<max_bytes_per_period>{per}<', text)
+    text = re.sub(r'<period_ms>\d+<', f'<period_ms>{period_ms}<', text)
+    with open(path, 'w') as f:
+        f.write(text)
+    return path
+
+
 class _Child:
     """A process (in a namespace), its own process group, output in a log file."""
 
@@ -100,9 +112,9 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
     ``cut_at``: take the link down this many seconds after the replay starts, for
     ``cut_seconds``. ``single_host``: every node in one namespace (the reference run).
     ``image_transport``: 'raw' or 'compressed' (mosaic_node's parameter of that name;
-    the bag must then hold CompressedImage frames). ``pacing``: the robot's processes
-    use ``config/multihost/fastdds_robot.xml`` (the camera writer's flow controller).
-    Output files go to ``out``.
+    the bag must then hold CompressedImage frames). ``pacing``: Mbit/s; the robot's
+    processes use ``config/multihost/fastdds_robot.xml`` with the camera writer's flow
+    controller set to that rate (:func:`paced_profile`). Output files go to ``out``.
     """
     from .io.bags import BagSource
     from .netns import Link
@@ -119,8 +131,10 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
         os.remove(pano)
     py = sys.executable
     bindir = os.path.dirname(py)
-    robot_xml = multihost_config('fastdds_robot.xml') if pacing else None
-    label = 'single_host' if single_host else condition + (' + pacing' if pacing else '')
+    robot_xml = paced_profile(os.path.join(out, 'fastdds_robot.xml'), pacing) if pacing \
+        else None
+    label = 'single_host' if single_host else condition + (
+        f' + pacing {pacing:g} Mbit/s' if pacing else '')
     rec = {'condition': label, 'pacing': bool(pacing), 'bag': bag,
            'bag_span': span, 'bag_counts': counts, 'panorama': pano, 'cut': None,
            'image_transport': image_transport}

@@ -110,7 +110,7 @@ def sweep_stale():
     gone = []
     for line in r.stdout.splitlines():
         name = line.split()[0] if line.split() else ''
-        m = re.fullmatch(PREFIX + r'(\d+)-\w+', name)
+        m = re.fullmatch(PREFIX + r'(\d+)-[\w-]+', name)
         if m and not _pid_alive(int(m.group(1))):
             _ip('netns', 'del', name, check=False)
             gone.append(name)
