@@ -174,3 +174,49 @@ def test_pep257_docstrings():
                         f'--add-ignore={ignore}', 'orientrack_ros'],
                        cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_multihost_parameter_files_name_only_declared_parameters(tmp_path):
+    # config/multihost/*.yaml override a few parameters: each must exist, with the type
+    # the node declares (rclpy ignores an unknown name in a params file silently)
+    code = '''
+import glob, os, sys, yaml, rclpy
+from rclpy.parameter import Parameter
+from orientrack_ros.nodes.bag_replay import BagReplay
+from orientrack_ros.nodes.mosaic_node import MosaicNode
+from orientrack_ros.nodes.ukf_node import UkfNode
+from orientrack_ros.io.importers import write_synth
+from orientrack_ros.io.synth import SynthConfig
+write_synth(sys.argv[2], SynthConfig(duration=2.0, still_time=1.0))
+rclpy.init()
+sections = {}
+for path in sorted(glob.glob(os.path.join(sys.argv[1], 'multihost', '*.yaml'))):
+    for name, section in yaml.safe_load(open(path)).items():
+        sections.setdefault(name, []).append((path, section['ros__parameters']))
+bad, seen = [], 0
+for cls in (BagReplay, MosaicNode, UkfNode):
+    kw = {'parameter_overrides': [Parameter('bag', value=sys.argv[2])]} \\
+        if cls is BagReplay else {}
+    n = cls(**kw)
+    for path, params in sections.pop(n.get_name(), []):
+        for k, v in params.items():
+            seen += 1
+            p = n.get_parameter_or(k, None)
+            if k not in n._parameters:
+                bad.append(f'{path}: {n.get_name()}.{k} not declared')
+            elif p.value is not None and type(p.value) is not type(v) and not (
+                    isinstance(p.value, list) and isinstance(v, list)):
+                bad.append(f'{path}: {n.get_name()}.{k} is {type(p.value).__name__}, '
+                           f'not {v!r}')
+    if hasattr(n, 'on_shutdown'):
+        n.on_shutdown()
+    n.destroy_node()
+bad += [f'no node {name}' for name in sections]
+rclpy.shutdown()
+print(seen, bad)
+'''
+    r = subprocess.run([sys.executable, '-c', code, os.path.join(ROOT, 'config'),
+                        str(tmp_path / 'bag')], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    seen, bad = r.stdout.strip().splitlines()[-1].split(' ', 1)
+    assert int(seen) >= 5 and bad == '[]', r.stdout
