@@ -59,7 +59,9 @@ def test_colcon_installed_node_starts_and_stops(colcon_install, tmp_path):
     p = subprocess.Popen([str(exe), '--ros-args', '--params-file', str(params)], env=env,
                          stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     import time
-    end = time.time() + 30
+    # a fresh install compiles the filter kernel (numba, no cache yet): ~10 s of CPU,
+    # 35 s measured on 2 cores shared with other work
+    end = time.time() + 150
     text = ''
     while time.time() < end and 'subscribed' not in text:
         time.sleep(0.1)
