@@ -105,8 +105,8 @@ def _rss_sampler(children, period, out, stop):
 
 
 def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_host=False,
-              image_transport='raw', domain_id=26, station_params=(), log=print,
-              timeout=None, pacing=False):
+              image_transport='raw', domain_id=None, station_params=(), log=print,
+              timeout=None, pacing=None):
     """Replay ``bag`` through the split graph over ``condition``; return the raw record.
 
     ``cut_at``: take the link down this many seconds after the replay starts, for
@@ -123,8 +123,7 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
     os.makedirs(logs, exist_ok=True)
     with BagSource(bag) as b:
         span = b.duration
-        counts = {t: b.topics[t].count for t in b.topics} if hasattr(
-            b.topics[next(iter(b.topics))], 'count') else {}
+        counts = {t: info.count for t, info in b.topics.items()}
     timeout = timeout or span + 90.0
     pano = os.path.abspath(os.path.join(out, 'panorama.png'))
     if os.path.exists(pano):
