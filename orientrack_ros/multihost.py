@@ -300,6 +300,13 @@ def summarize(rec, reference=None):
     m = mos[-1][1] if mos else {}
     u = ukf[-1][1] if ukf else {}
     s['missing_orientations'] = int(_num(m.get('missing_orientations')))
+    s['mosaic_orientations_received'] = int(_num(m.get('orientations_received')))
+    # samples the 200 Hz stream held between the first and last one the station got:
+    # each was received by mosaic_node or must be counted missing by it (lost on the
+    # link, never published, or overflowed out of its own queue under load)
+    if sent.size > 1 and st.size > 1:
+        period = float(np.median(np.diff(sent)))
+        s['orient_stream_samples'] = int(round((st[-1] - st[0]) / period)) + 1
     counts = rec.get('bag_counts', {})
     cam = next((t for t in counts if t.startswith('/camera/image')), None)
     s['frames_sent'] = int(counts.get(cam, 0)) if cam else 0

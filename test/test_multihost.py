@@ -94,6 +94,15 @@ def test_only_the_veth_and_loopback_exist_inside():
     assert not _ours()
 
 
+def _counters_account_for_every_sample(s, report):
+    # every sample of the stream reached mosaic_node or is in missing_orientations (its
+    # own queue can overflow too on a loaded machine: that is counted the same way)
+    total = s['mosaic_orientations_received'] + s['missing_orientations']
+    assert abs(total - s['orient_stream_samples']) <= 0.02 * s['orient_stream_samples'] + 10, \
+        (total, s['orient_stream_samples'], report)
+    assert s['missing_orientations'] >= s['orient_lost'] - 10, report
+
+
 def test_split_graph_over_a_good_link_survives_a_5_s_cut(bag, reference, tmp_path):
     from orientrack_ros import multihost as M
     rec = M.run_split(bag, str(tmp_path), condition='good', cut_at=CUT_AT, cut_seconds=CUT,
@@ -115,8 +124,8 @@ def test_split_graph_over_a_good_link_survives_a_5_s_cut(bag, reference, tmp_pat
     assert s['orient_lost_during_cut'] > 0.9 * s['orient_sent_during_cut'] > 0.9 * CUT * 180
     lost_outside = s['orient_lost'] - s['orient_lost_during_cut']
     assert lost_outside <= 0.01 * s['orient_sent'], report
-    assert abs(s['missing_orientations'] - s['orient_lost']) <= 0.05 * s['orient_lost'] + 5, \
-        report
+    _counters_account_for_every_sample(s, report)
+    assert s['missing_orientations'] >= 0.95 * s['orient_lost_during_cut'], report
     assert s['latency_ms_p50'] < 1000.0, report
     # after the cut: orientation and frames flow again, painting resumes
     assert s['orient_back_after_s'] < 10.0, report
@@ -147,7 +156,7 @@ def test_bad_link_with_paced_camera_keeps_orientation_flowing(bag, reference, tm
     # the camera offers twice what the link carries: orientation still arrives, nearly
     # all of it, and the losses are counted
     assert s['orient_received'] >= 0.99 * s['orient_sent'] > 0, report
-    assert abs(s['missing_orientations'] - s['orient_lost']) <= 5, report
+    _counters_account_for_every_sample(s, report)
     assert s['latency_ms_p50'] < 1000.0, report
     # some frames get through and are painted; fewer than sent (the link cannot carry them)
     assert 0 < s['frames_received'] < s['frames_sent'], report
