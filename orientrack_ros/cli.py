@@ -37,7 +37,7 @@ def cmd_demo(args):
 def cmd_evaluate(args):
     """Errors and plots of an estimate (recorded or computed here) against ground truth."""
     from .core import estimate_orientation
-    from .evaluation import evaluate, read_streams
+    from .evaluation import evaluate, read_streams, score_mosaic
     s = read_streams(args.bag, progress=_progress_fn('evaluate'))
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
@@ -59,10 +59,25 @@ def cmd_evaluate(args):
     ev = evaluate(est_t, est_q, s.gt_t, s.gt_q, s.imu_t, s.gyro, s.accel, plot=plot,
                   title=f'{os.path.basename(os.path.abspath(args.bag))}: {source}',
                   body_alignment=args.body_alignment)
+    m_t, m_q = s.mosaic_t, s.mosaic_q
+    if args.estimate and e.mosaic_t is not None:
+        m_t, m_q = e.mosaic_t, e.mosaic_q
+    if m_t is not None and m_t.shape[0] >= 2:
+        ev.extra = score_mosaic(m_t, m_q, est_t, est_q, s.gt_t, s.gt_q, args.body_alignment)
     print(f'{args.bag}: {ev.n} estimates ({source}) over {ev.span:.1f} s, deg RMS after '
           f'heading alignment{" and body alignment" if args.body_alignment else ""}:\n')
     print(ev.table())
     print(f'\nwrote {plot}')
+    return 0
+
+
+def cmd_stitch(args):
+    """Paint a bag's camera frames offline into a panorama; coverage and errors."""
+    from .stitching import stitch_bag
+    text = stitch_bag(args.bag, args.output, orientation=args.orientation,
+                      registration=args.registration, blend=args.blend, width=args.width,
+                      height=args.height, hfov_deg=args.hfov, progress=_progress_fn('stitch'))
+    print(text)
     return 0
 
 
@@ -125,9 +140,12 @@ def cmd_import_ese650(args):
     """ESE 650 .mat files -> rosbag2 bag."""
     from .io.importers import import_ese650
     cal = args.calibration
+    scene = load_image_rgb(args.scene) if args.scene else None
     s = import_ese650(args.imu, args.output, calibration=cal, hfov_deg=args.hfov,
                       storage=args.storage, overwrite=args.overwrite,
-                      progress=_progress_fn('ese650'))
+                      progress=_progress_fn('ese650'), scene=scene,
+                      scene_rate=args.scene_rate, scene_size=(args.width, args.height),
+                      scene_noise=args.noise, seed=args.seed)
     print(s.text())
     return 0
 
@@ -235,6 +253,16 @@ def build_parser():
                    help="calibration JSON (orientrack calibrate), or 'datasheet'; default: "
                    'the calibration fitted on the public sets that ships with the package')
     e.add_argument('--hfov', type=float, default=60.0, help='camera horizontal FOV, deg')
+    e.add_argument('--scene', help='equirectangular photo: render the camera frames from it '
+                   'along the Vicon orientation (camera along body +x) instead of camN.mat')
+    e.add_argument('--scene-rate', type=float, default=10.0,
+                   help='frame rate of the rendered frames, Hz (default 10)')
+    e.add_argument('--width', type=int, default=320, help='rendered frame width (default 320)')
+    e.add_argument('--height', type=int, default=240,
+                   help='rendered frame height (default 240)')
+    e.add_argument('--noise', type=int, default=3,
+                   help='sensor noise of rendered frames, +- grey levels (default 3)')
+    e.add_argument('--seed', type=int, default=0, help='noise seed of rendered frames')
     _bag_output_args(e)
     e.set_defaults(func=cmd_import_ese650)
     b = sub.add_parser('import-broad', help='BROAD trial .mat -> bag',
@@ -261,6 +289,27 @@ def build_parser():
     y.add_argument('--seed', type=int, default=0)
     _bag_output_args(y)
     y.set_defaults(func=cmd_synth)
+    st = sub.add_parser('stitch', help="paint a bag's camera frames into a panorama offline",
+                        description='Paints /camera/image_raw of BAG with the best orientation '
+                        'available offline: the UKF over /imu/data_raw slerped at the frame '
+                        'stamps (or --orientation ground-truth), each frame registered against '
+                        'the canvas in all three angles (as mosaic_node). Prints coverage and, '
+                        'when the bag has /ground_truth/orientation, the errors of the '
+                        'painted orientations beside the UKF.')
+    st.add_argument('bag')
+    st.add_argument('-o', '--output', default='panorama.png',
+                    help='panorama file (.png with alpha = coverage, or .jpg)')
+    st.add_argument('--width', type=int, default=2048, help='canvas width (default 2048)')
+    st.add_argument('--height', type=int, default=1024, help='canvas height (default 1024)')
+    st.add_argument('--blend', default='two_band', help='overwrite, feather or two_band')
+    st.add_argument('--registration', default='rotation',
+                    help='rotation (default), heading or off')
+    st.add_argument('--orientation', choices=['imu', 'ground-truth'], default='imu',
+                    help='prior orientation: the UKF on /imu/data_raw (default) or '
+                    '/ground_truth/orientation (then registration is off)')
+    st.add_argument('--hfov', type=float, default=60.0,
+                    help='horizontal FOV when the bag has no camera_info, deg')
+    st.set_defaults(func=cmd_stitch)
     v = sub.add_parser('convert-bag', help='any bag (ROS 1 too) -> rosbag2 mcap or sqlite3')
     v.add_argument('input')
     _bag_output_args(v)

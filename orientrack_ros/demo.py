@@ -213,10 +213,10 @@ def _diag(diags, suffix):
 def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_process=False,
              domain_id=None, log=print):
     """Run the demo end to end; return the report dict (errors, counts, times, paths)."""
-    from .evaluation import evaluate, read_streams
+    from .evaluation import evaluate, read_streams, score_mosaic
     from .io.importers import write_synth
     from .io.synth import SynthConfig
-    from .nodes.mosaic_node import save_panorama
+    from .io.images import save_panorama
     t_start = time.monotonic()
     os.makedirs(out, exist_ok=True)
     if bag is None:
@@ -239,6 +239,9 @@ def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_p
                       plot=os.path.join(out, 'orientation.png'),
                       title=f'{os.path.basename(os.path.abspath(bag))}: orientation from '
                       f'ukf_node ({res.est_topic}) against ground truth')
+        if res.mosaic_t is not None and res.mosaic_t.shape[0] >= 2:
+            ev.extra = score_mosaic(res.mosaic_t, res.mosaic_q, res.est_t, res.est_q,
+                                    inp.gt_t, inp.gt_q)
         report['evaluation'] = ev
         files.append('orientation.png')
     pano = _last_image(g['bag'], '/panorama')
@@ -290,8 +293,9 @@ def demo_report(r, single_process, rate):
               f'| stitching time per frame p50 / p99 | {m.get("paint_ms_p50", "?")} / '
               f'{m.get("paint_ms_p99", "?")} ms |',
               f'| panorama coverage | {100 * r.get("coverage", 0):.1f} % of the sphere |',
-              f'| frames registered / final heading correction | '
-              f'{m.get("frames_registered", "?")} / {m.get("heading_correction_deg", "?")} deg |',
+              f'| frames registered / final correction (heading) | '
+              f'{m.get("frames_registered", "?")} / {m.get("correction_deg", "?")} '
+              f'({m.get("heading_correction_deg", "?")}) deg |',
               f'| wall time (graph / whole demo) | {r["wall_s"]:.1f} / {r["total_s"]:.1f} s |',
               '']
     return '\n'.join(lines) + '\n'

@@ -20,6 +20,7 @@ from .io.bags import BagSource, stamp_seconds
 from .io.importers import GT_TOPIC, IMU_TOPIC
 
 ESTIMATE_TOPICS = ('/orientation', '/imu/data')
+MOSAIC_TOPIC = '/mosaic/orientation'
 
 
 @dataclass
@@ -34,6 +35,8 @@ class Streams:
     est_t: Optional[np.ndarray] = None
     est_q: Optional[np.ndarray] = None
     est_topic: str = ''
+    mosaic_t: Optional[np.ndarray] = None   #: mosaic/orientation (visual-inertial)
+    mosaic_q: Optional[np.ndarray] = None
 
 
 def _quat_of(m):
@@ -56,6 +59,10 @@ def read_streams(path, progress=None):
             msgs = bag.read_topic(GT_TOPIC, progress)
             s.gt_t = np.array([stamp_seconds(m) for _, m in msgs])
             s.gt_q = np.array([_quat_of(m) for _, m in msgs])
+        if MOSAIC_TOPIC in bag.topics:
+            msgs = bag.read_topic(MOSAIC_TOPIC, progress)
+            s.mosaic_t = np.array([stamp_seconds(m) for _, m in msgs])
+            s.mosaic_q = np.array([_quat_of(m) for _, m in msgs])
         for topic in ESTIMATE_TOPICS:
             if topic in bag.topics:
                 msgs = bag.read_topic(topic, progress)
@@ -80,6 +87,7 @@ class Evaluation:
     accel_inclination: Optional[float]
     n: int
     span: float
+    extra: list = None   #: [(name, ErrorReport)] more estimators (mosaic/orientation)
 
     def table(self):
         """Markdown table."""
@@ -92,7 +100,30 @@ class Evaluation:
                         f'{g.heading:.2f} |')
         if self.accel_inclination is not None:
             rows.append(f'| accelerometer tilt only | - | {self.accel_inclination:.2f} | - |')
+        for name, r in self.extra or ():
+            rows.append(f'| {name} | {r.total:.2f} | {r.inclination:.2f} | {r.heading:.2f} |')
         return '\n'.join(rows)
+
+
+def score_mosaic(mosaic_t, mosaic_q, est_t, est_q, gt_t, gt_q, body_alignment=False):
+    """Rows for mosaic/orientation and for the estimate at the same (frame) stamps.
+
+    Returns ``[(name, ErrorReport)]``; empty when the two do not overlap.
+    """
+    mosaic_t = np.asarray(mosaic_t, float)
+    inside = (mosaic_t >= max(gt_t[0], est_t[0])) & (mosaic_t <= min(gt_t[-1], est_t[-1]))
+    if inside.sum() < 2:
+        return []
+    t, q = mosaic_t[inside], quat.normalize(np.asarray(mosaic_q, float)[inside])
+    gt = interpolate_quat(gt_t, gt_q, t)
+    est = interpolate_quat(est_t, quat.normalize(np.asarray(est_q, float)), t)
+    ok = np.all(np.isfinite(est), axis=1)
+    if ok.sum() < 2:
+        return []
+    return [('mosaic/orientation (visual-inertial)',
+             orientation_errors(q[ok], gt[ok], body_alignment=body_alignment)),
+            ('orientrack UKF at the same frame stamps',
+             orientation_errors(est[ok], gt[ok], body_alignment=body_alignment))]
 
 
 def evaluate(est_t, est_q, gt_t, gt_q, imu_t=None, gyro=None, accel=None, plot=None,

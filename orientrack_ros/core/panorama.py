@@ -23,11 +23,17 @@ import numpy as np
 from . import quaternion as quat
 from ._kernel import njit, prange
 from .errors import OrientrackError
+from .registration import Registrar, mark_birth
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 PROJECTIONS = ('equirectangular', 'cylindrical')
 BLENDS = ('overwrite', 'feather', 'two_band')
+REGISTRATIONS = ('off', 'heading', 'rotation')
+#: defaults of the tracked correction (chosen by cross-validation over recordings)
+CORRECTION_GAIN = 0.7
+MAX_CORRECTION_STEP = 0.01   # rad per frame
+RECENT_AGE = 3
 
 
 @dataclass
@@ -313,22 +319,36 @@ class Mosaic:
         pixel is most central: hides seams without ghosting).
     :param extrinsic: R_body_optical (3x3); default: camera looks along body +x.
     :param smooth_sigma: Gaussian smoothing of the rendered panorama, px (0: none).
-    :param refine_heading: register each frame against the canvas before painting it and
-        track a heading correction (the one angle an IMU without magnetometer cannot
-        observe); ``heading_gain`` is the fraction of each measured residual applied,
-        ``max_heading_step`` (rad) caps it per frame. Registration uses only canvas
-        pixels painted ``register_age`` frames ago or earlier: a chain of links to
-        frames just before would let the correction wander.
+    :param registration: 'off'; 'rotation': before painting, register each frame against
+        the canvas in all three angles (:mod:`orientrack_ros.core.registration`) and track
+        a world-frame rotation correction applied to every orientation; 'heading': the
+        same, but only the rotation about world z is corrected (the one angle an IMU
+        without magnetometer cannot observe). ``correction_gain`` is the fraction of each
+        measured residual applied, ``max_correction_step`` (rad) caps it per frame.
+        Registration uses only canvas pixels first painted ``register_age`` frames ago or
+        earlier: a chain of links to frames just before would let the correction wander.
+    :param recent_age: when too little content is ``register_age`` frames old (the camera
+        explores), register against content this many frames old (0: do not).
+    :param refine_heading: shorthand for ``registration='heading'`` (when
+        ``registration`` is not given).
+    :param registrar: a :class:`~orientrack_ros.core.registration.Registrar` (its
+        thresholds), or None for the default one.
     """
 
     def __init__(self, width=2048, height=1024, projection='equirectangular',
                  blend='feather', extrinsic=None, smooth_sigma=0.0, band_sigma=4.0,
-                 feather_edge=0.25, refine_heading=False, heading_gain=0.5,
-                 max_heading_step=0.005, heading_deadband=0.0, register_age=15):
+                 feather_edge=0.25, refine_heading=False, registration=None,
+                 correction_gain=CORRECTION_GAIN, max_correction_step=MAX_CORRECTION_STEP,
+                 register_age=15, registrar=None, recent_age=RECENT_AGE):
         if blend not in BLENDS:
             raise OrientrackError(f'blend must be one of {BLENDS!r}, got {blend!r}')
         if not (16 <= width <= 32768 and 8 <= height <= 16384):
             raise OrientrackError(f'canvas size {width}x{height} out of range')
+        if registration is None:
+            registration = 'heading' if refine_heading else 'off'
+        if registration not in REGISTRATIONS:
+            raise OrientrackError(f'registration must be one of {REGISTRATIONS!r}, got '
+                                  f'{registration!r}')
         self.width, self.height = int(width), int(height)
         self.projection = projection
         self.blend = blend
@@ -340,11 +360,12 @@ class Mosaic:
         self.smooth_sigma = float(smooth_sigma)
         self.band_sigma = float(band_sigma)
         self.feather_edge = float(feather_edge)
-        self.refine_heading = bool(refine_heading)
-        self.heading_gain = float(heading_gain)
-        self.max_heading_step = float(max_heading_step)
-        self.heading_deadband = float(heading_deadband)
+        self.registration = registration
+        self.correction_gain = float(correction_gain)
+        self.max_correction_step = float(max_correction_step)
         self.register_age = int(register_age)
+        self.recent_age = int(recent_age)
+        self.registrar = registrar if registrar is not None else Registrar()
         az, el = canvas_angles(self.width, self.height, projection)
         self._sin_az, self._cos_az = np.sin(az), np.cos(az)
         self._sin_el, self._cos_el = np.sin(el), np.cos(el)
@@ -362,9 +383,32 @@ class Mosaic:
             self.wta = np.zeros((1, 1, 3), np.float32)
             self.best = np.zeros((1, 1), np.float32)
         self.age = np.zeros((h, w), np.int32)   #: frame index that last set each pixel
+        self.birth = np.full((h, w), -1, np.int32)   #: frame index that first painted it
         self.frames = 0
-        self.heading_correction = 0.0   #: rad, world yaw added to every orientation
-        self.registered = 0             #: frames whose heading residual was measured
+        self.registrar.reset_counts()
+        self.last_registration = None   #: RegistrationResult of the latest frame (or None)
+        self.reset_correction()
+
+    def reset_correction(self):
+        """Forget the tracked orientation correction (time jump, new session)."""
+        self._correction = np.array([0.0, 0.0, 0.0, 1.0])
+        self.orientation = None   #: body-to-world orientation the latest frame was painted at
+
+    @property
+    def correction(self):
+        """World-frame rotation vector (rad) applied to every orientation before painting."""
+        return quat.to_rotvec(self._correction)
+
+    @property
+    def heading_correction(self):
+        """Rotation about world z of the correction, rad."""
+        c = self._correction
+        return 2.0 * math.atan2(c[2], c[3])
+
+    @property
+    def registered(self):
+        """Frames whose registration was accepted."""
+        return self.registrar.accepted
 
     def footprint(self, q, cam):
         """Canvas rows and columns (index arrays) that a frame can paint."""
@@ -418,11 +462,11 @@ class Mosaic:
         if frame.shape[:2] != (cam.height, cam.width):
             raise OrientrackError(f'frame is {frame.shape[1]}x{frame.shape[0]} but the camera '
                                   f'is {cam.width}x{cam.height}')
-        if self.refine_heading and self.frames > self.register_age:
-            self._refine(frame, q, cam)
-        if self.heading_correction != 0.0:
-            hc = 0.5 * self.heading_correction
-            q = quat.multiply(np.array([0.0, 0.0, math.sin(hc), math.cos(hc)]), q)
+        q = quat.as_quat(q)
+        first = self.recent_age if 0 < self.recent_age < self.register_age else self.register_age
+        if self.registration != 'off' and self.frames > first:
+            self._register(frame, q, cam)
+        q = quat.normalize(quat.multiply(self._correction, q))
         rows, cols = self.footprint(q, cam)
         m = camera_matrix(q, self.extrinsic)
         edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
@@ -430,73 +474,31 @@ class Mosaic:
                    rows, cols, self._sin_el, self._cos_el, self._sin_az, self._cos_az,
                    self.mode, self.acc, self.wsum, self.wta, self.best, edge, self.age,
                    self.frames)
+        mark_birth(self.wsum, self.birth, rows, cols, self.frames)
+        self.orientation = q
         self.frames += 1
         return n
 
-    def _refine(self, frame, q, cam, iterations=3):
-        """Measure the heading residual of a frame against the canvas; update the correction.
-
-        Lucas-Kanade (inverse compositional, translation) on the overlap at half
-        resolution; the column shift is a heading error.
-        """
-        import cv2
-        hc = 0.5 * self.heading_correction
-        qc = quat.multiply(np.array([0.0, 0.0, math.sin(hc), math.cos(hc)]), q)
-        rows, cols = self.footprint(qc, cam)
-        rows, cols = rows[::2], cols[::2]
-        if rows.shape[0] < 16 or cols.shape[0] < 16:
-            return
-        patch = np.empty((rows.shape[0], cols.shape[0]), np.float32)
-        seen = np.empty_like(patch)
-        canvas = np.empty_like(patch)
-        _sample(frame, camera_matrix(qc, self.extrinsic), float(cam.fx), float(cam.fy),
-                float(cam.cx), float(cam.cy), rows, cols, self._sin_el, self._cos_el,
-                self._sin_az, self._cos_az, patch, seen, self.mode, self.acc, self.wsum,
-                self.wta, canvas, self.age, self.frames - self.register_age)
-        cov = np.isfinite(canvas)
-        canvas[~cov] = 0.0
-        mask = (seen > 0) & cov
-        mask = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-        if mask.sum() < max(800, 0.25 * (seen > 0).sum()):
-            return                       # too little overlap to measure anything
-        patch = cv2.blur(patch, (3, 3))
-        canvas = cv2.blur(canvas, (3, 3))
-        # inverse-compositional form: the gradient (and the normal matrix) of the frame
-        # patch are computed once; each iteration only re-warps the canvas
-        gy, gx = np.gradient(patch)
-        gx, gy = gx[mask], gy[mask]
-        a = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]], dtype=float)
-        if np.linalg.cond(a) > 1e4 or a[0, 0] < 1e-3 * mask.sum():
-            return                       # no texture to register on
-        a_inv = np.linalg.inv(a)
-        t = patch[mask]
-        ys, xs = np.nonzero(mask)
-        n = xs.shape[0]
-        width = 4096    # remap maps must stay under 32767 columns: fold the point list
-        pad = (-n) % width
-        xs = np.concatenate([xs, np.zeros(pad, xs.dtype)]).astype(np.float32).reshape(-1, width)
-        ys = np.concatenate([ys, np.zeros(pad, ys.dtype)]).astype(np.float32).reshape(-1, width)
-        d = np.zeros(2)
-        for _ in range(iterations):
-            warped = cv2.remap(canvas, xs + np.float32(d[0]), ys + np.float32(d[1]),
-                               cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()[:n]
-            it = t - warped
-            d += a_inv @ np.array([gx @ it, gy @ it])
-            if np.abs(d).max() > 6:      # not a small residual: do not trust it
-                return
-        # patch columns are every 2nd canvas column: du in canvas px = 2 d_x; the content
-        # sits d further right in the canvas, i.e. at a smaller azimuth
-        du = 2.0 * d[0]
-        self.registered += 1
-        # dead band: residuals below heading_deadband canvas px are registration noise
-        # (bilinear sampling, seams); integrating them would make the heading wander
-        if abs(du) < self.heading_deadband:
-            return
-        du -= math.copysign(self.heading_deadband, du)
-        dpsi = -du * 2.0 * math.pi / self.width
-        step = float(np.clip(self.heading_gain * dpsi, -self.max_heading_step,
-                             self.max_heading_step))
-        self.heading_correction += step
+    def _register(self, frame, q, cam):
+        """Register a frame against old enough canvas content; update the correction."""
+        prior = quat.normalize(quat.multiply(self._correction, q))
+        res = self.registrar.register(frame, cam, camera_matrix(prior, self.extrinsic),
+                                      self.acc, self.wsum, self.birth,
+                                      self.frames - self.register_age, self.projection,
+                                      (self.frames - self.recent_age if self.recent_age > 0
+                                       else None))
+        self.last_registration = res
+        if not res.ok:
+            return                     # no confident measurement: the correction holds
+        e = res.rotvec.copy()
+        if self.registration == 'heading':
+            e[:2] = 0.0
+        step = self.correction_gain * e
+        n = float(np.linalg.norm(step))
+        if n > self.max_correction_step:
+            step *= self.max_correction_step / n
+        self._correction = quat.normalize(quat.multiply(quat.from_rotvec(step),
+                                                        self._correction))
 
     def coverage(self):
         """(H, W) bool: painted pixels."""

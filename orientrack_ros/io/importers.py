@@ -129,11 +129,16 @@ def _mag_message(ty, t, m):
 
 
 def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap',
-                  overwrite=False, progress=_noop):
+                  overwrite=False, progress=_noop, scene=None, scene_rate=10.0,
+                  scene_size=(320, 240), scene_noise=3, seed=0):
     """ESE 650 ``imuRawN.mat`` (+ ``viconRotN.mat``, ``camN.mat`` when present) -> bag.
 
     :param calibration: :class:`ImuCalibration`, a JSON path, 'datasheet', or None for
         the calibration fitted on the six public sets that ships with the package.
+    :param scene: equirectangular (H, W, 3) uint8 photo: render the camera frames from it
+        along the Vicon orientation (slerped at the frame stamps, camera along body +x,
+        pinhole ``scene_size`` with ``hfov_deg``, ``scene_rate`` Hz, uniform sensor noise
+        of +-``scene_noise`` grey levels) instead of using ``camN.mat``. Needs Vicon.
     """
     from ..core.calibration import ImuCalibration
     from ..core.panorama import Camera
@@ -146,7 +151,15 @@ def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap'
         calibration = ImuCalibration.from_json(calibration)
     rec = load_ese650(imu_path, calibration)
     cam = frames = None
-    if rec.cam is not None:
+    skipped = 0
+    if scene is not None:
+        if rec.gt_t is None:
+            raise OrientrackError(f'{str(imu_path)!r}: --scene renders frames along the Vicon '
+                                  f'orientation, but there is no viconRot file beside it')
+        cam_t, frames, cam, skipped = _scene_frames(rec, scene, hfov_deg, scene_rate,
+                                                    scene_size, scene_noise, seed)
+        rec.cam_t, rec.cam = cam_t, None
+    elif rec.cam is not None:
         h, w = rec.cam.shape[:2]
         cam = Camera.from_hfov(w, h, hfov_deg)
         frames = (np.ascontiguousarray(rec.cam[..., k]) for k in range(rec.cam.shape[3]))
@@ -157,9 +170,49 @@ def import_ese650(imu_path, out, calibration=None, hfov_deg=60.0, storage='mcap'
                        f'the gyro and removed (ground truth moved onto the IMU clock)')
     else:
         s.notes.append('no Vicon file: no ground truth')
-    s.notes.append('camera: ' + (f'{rec.cam.shape[3]} frames, hfov {hfov_deg:g} deg'
-                                 if rec.cam is not None else 'none (no camN.mat)'))
+    if scene is not None:
+        s.notes.append(f'camera: {rec.cam_t.shape[0]} frames {cam.width}x{cam.height} at '
+                       f'{scene_rate:g} Hz rendered from the scene along Vicon (hfov '
+                       f'{hfov_deg:g} deg, noise +-{scene_noise}); {skipped} frame times '
+                       f'skipped (no valid Vicon there)')
+    else:
+        s.notes.append('camera: ' + (f'{rec.cam.shape[3]} frames, hfov {hfov_deg:g} deg'
+                                     if rec.cam is not None else 'none (no camN.mat)'))
     return s
+
+
+def _scene_frames(rec, scene, hfov_deg, rate, size, noise, seed):
+    """Frame stamps, a frame generator, the camera and the skipped count (see --scene)."""
+    from ..core.calibration import interpolate_quat
+    from ..core.panorama import Camera, ViewRenderer
+    scene = np.asarray(scene)
+    if scene.ndim != 3 or scene.shape[2] != 3 or scene.dtype != np.uint8:
+        raise OrientrackError(f'scene must be an (H, W, 3) uint8 image, got {scene.shape} '
+                              f'{scene.dtype}')
+    if not 0.1 <= rate <= 120.0:
+        raise OrientrackError(f'scene frame rate must be in [0.1, 120] Hz, got {rate!r}')
+    w, h = int(size[0]), int(size[1])
+    cam = Camera.from_hfov(w, h, hfov_deg).check()
+    # frames where both the IMU and the ground truth exist
+    t0 = max(rec.t[0], rec.gt_t[0])
+    t1 = min(rec.t[-1], rec.gt_t[-1])
+    if t1 - t0 < 1.0 / rate:
+        raise OrientrackError('IMU and Vicon overlap by less than one frame period')
+    ts = t0 + 0.5 / rate + np.arange(int(np.floor((t1 - t0) * rate))) / rate
+    q = interpolate_quat(rec.gt_t, rec.gt_q, ts)
+    ok = np.all(np.isfinite(q), axis=1)
+    ts, q = ts[ok], q[ok]
+    renderer = ViewRenderer(scene, cam, supersample=2)
+    rng = np.random.default_rng(seed)
+
+    def frames():
+        for k in range(ts.shape[0]):
+            img = renderer.render(q[k]).astype(np.int16)
+            if noise > 0:
+                img += rng.integers(-noise, noise + 1, img.shape, dtype=np.int16)
+            yield np.clip(img, 0, 255).astype(np.uint8)
+
+    return ts, frames(), cam, int((~ok).sum())
 
 
 def import_broad(path, out, start_time=1000.0, storage='mcap', overwrite=False,

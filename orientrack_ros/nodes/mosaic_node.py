@@ -13,8 +13,12 @@ from sensor_msgs.msg import CameraInfo, Image, Imu
 from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
-from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
+from ..core.panorama import (BLENDS, CORRECTION_GAIN, MAX_CORRECTION_STEP, PROJECTIONS,
+                             R_BODY_OPTICAL, REGISTRATIONS, Camera, Mosaic)
+from ..core.registration import REASONS
+from ..core.registration import warm_up as registration_warm_up
 from ..core.sync import GapCounter, OrientationBuffer
+from ..io.images import save_panorama  # noqa: F401 (also this module's API)
 from . import conversions as conv
 from . import qos
 from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_jump_back,
@@ -22,36 +26,19 @@ from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_ju
 from .params import declare, log_effective, result
 
 
-def save_panorama(path, rgb, coverage):
-    """Write PNG (RGBA, alpha 0 where unpainted) or JPEG (RGB); raise OrientrackError."""
-    import cv2
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in ('.png', '.jpg', '.jpeg'):
-        raise OrientrackError(f'save_path must end in .png, .jpg or .jpeg, got {path!r}')
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    if ext == '.png':
-        img = np.dstack([rgb[:, :, ::-1], np.where(coverage, 255, 0).astype(np.uint8)])
-    else:
-        img = rgb[:, :, ::-1]
-    tmp = path + '.partial' + ext
-    if not cv2.imwrite(tmp, img):
-        raise OrientrackError(f'cannot write {path!r}')
-    os.replace(tmp, path)
-
-
 def warm_up(mosaic):
     """Compile every kernel the mosaic uses (paint, register, render) on a small canvas.
 
-    Then the first frames are not stalled by numba: compiling the registration kernel
+    Then the first frames are not stalled by numba: compiling the registration kernels
     alone takes over a second with a cold cache. Registration is compiled whatever
-    ``refine_heading`` says, since it can be switched on at run time.
+    ``registration`` says, since it can be switched on at run time.
     """
+    registration_warm_up()
     cam = Camera.from_hfov(64, 48, 60.0)
     frame = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
     for blend in BLENDS:
         m = Mosaic(256, 128, mosaic.projection, blend, mosaic.extrinsic,
-                   refine_heading=True, register_age=1)
+                   registration='rotation', register_age=1)
         for yaw in (0.0, 0.002, 0.004, 0.006):
             m.add(frame, [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], cam)
         m.render()
@@ -77,17 +64,17 @@ class MosaicNode(Node):
         self.blend = declare(self, 'blend', 'two_band', f'blending: {", ".join(BLENDS)}')
         self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
                               'px (0: none)', 0.0, 50.0)
-        refine = declare(self, 'refine_heading', True, 'register each frame against the '
-                         'canvas and track a heading correction (hides the heading drift '
-                         'an IMU without magnetometer has)', read_only=True)
-        h_gain = declare(self, 'heading_gain', 0.5, 'fraction of each measured heading '
-                         'residual applied', 0.0, 1.0)
-        h_step = declare(self, 'max_heading_step', 0.005, 'largest heading correction per '
-                         'frame, rad', 0.0, 0.1)
-        h_dead = declare(self, 'heading_deadband', 0.0, 'heading residuals smaller than this '
-                         '(canvas px) are treated as registration noise', 0.0, 100.0)
+        self.registration = declare(self, 'registration', 'rotation', 'register each frame '
+                                    'against the canvas and track a world-frame orientation '
+                                    'correction: rotation (all three angles), heading '
+                                    '(about world z only) or off')
+        c_gain = declare(self, 'correction_gain', CORRECTION_GAIN, 'fraction of each measured '
+                         'orientation residual applied to the correction', 0.0, 1.0)
+        c_step = declare(self, 'max_correction_step', MAX_CORRECTION_STEP, 'largest change of the '
+                         'correction per frame, rad', 0.0, 0.5)
         h_age = declare(self, 'register_age', 15, 'register only against canvas pixels '
-                        'painted this many frames ago or earlier', 1, 100000, read_only=True)
+                        'first painted this many frames ago or earlier', 1, 100000,
+                        read_only=True)
         self.source = declare(self, 'orientation_source', 'orientation',
                               "'orientation' (QuaternionStamped on orientation) or 'imu' "
                               '(sensor_msgs/Imu on imu/data)', read_only=True)
@@ -130,15 +117,18 @@ class MosaicNode(Node):
                             read_only=True)
         diag_period = declare(self, 'diagnostics_period', 1.0, 'period of /diagnostics, s',
                               0.05, 3600.0, read_only=True)
+        if self.registration not in REGISTRATIONS:
+            raise SystemExit(f'registration must be one of {", ".join(REGISTRATIONS)}, got '
+                             f'{self.registration!r}')
         if self.source not in ('orientation', 'imu'):
             raise SystemExit(f"orientation_source must be 'orientation' or 'imu', got "
                              f'{self.source!r}')
         try:
             extrinsic = np.asarray(ext, dtype=float).reshape(3, 3)
             self.mosaic = Mosaic(p['width'], p['height'], p['projection'], self.blend,
-                                 extrinsic, self.smooth, refine_heading=refine,
-                                 heading_gain=h_gain, max_heading_step=h_step,
-                                 heading_deadband=h_dead, register_age=h_age)
+                                 extrinsic, self.smooth, registration=self.registration,
+                                 correction_gain=c_gain, max_correction_step=c_step,
+                                 register_age=h_age)
         except (OrientrackError, ValueError) as e:
             raise SystemExit(f'bad mosaic parameters: {e}') from None
         self.buffer = OrientationBuffer(span, max_gap=gap)
@@ -183,6 +173,7 @@ class MosaicNode(Node):
         latched = qos.LATCHED
         self.pub = self.create_publisher(Image, 'panorama', latched)
         self.pub_cov = self.create_publisher(Image, 'panorama/coverage', latched)
+        self.pub_q = self.create_publisher(QuaternionStamped, 'mosaic/orientation', qos.OUTPUT)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
         in_orient = qos.sensor_input('best_effort', 200)
         if self.source == 'imu':
@@ -203,8 +194,8 @@ class MosaicNode(Node):
         steady_timer(self, diag_period, self._publish_diagnostics)
         steady_timer(self, 0.05, self._expire_pending)
         log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
-                             'refine_heading', 'heading_gain', 'max_heading_step',
-                             'heading_deadband', 'register_age',
+                             'registration', 'correction_gain', 'max_correction_step',
+                             'register_age',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
                              'max_backlog',
@@ -220,6 +211,8 @@ class MosaicNode(Node):
         for p in params:
             if p.name == 'blend' and p.value not in BLENDS:
                 return result(False, f'blend must be one of {BLENDS}')
+            if p.name == 'registration' and p.value not in REGISTRATIONS:
+                return result(False, f'registration must be one of {REGISTRATIONS}')
         return result(True)
 
     def _apply(self, params):
@@ -228,18 +221,17 @@ class MosaicNode(Node):
                 self.blend = p.value
                 m = self.mosaic
                 self.mosaic = Mosaic(m.width, m.height, m.projection, p.value, m.extrinsic,
-                                     self.smooth, refine_heading=m.refine_heading,
-                                     heading_gain=m.heading_gain,
-                                     max_heading_step=m.max_heading_step,
-                                     heading_deadband=m.heading_deadband,
+                                     self.smooth, registration=m.registration,
+                                     correction_gain=m.correction_gain,
+                                     max_correction_step=m.max_correction_step,
                                      register_age=m.register_age)
                 self.get_logger().info(f'blend set to {p.value}: canvas cleared')
-            elif p.name == 'heading_gain':
-                self.mosaic.heading_gain = p.value
-            elif p.name == 'max_heading_step':
-                self.mosaic.max_heading_step = p.value
-            elif p.name == 'heading_deadband':
-                self.mosaic.heading_deadband = p.value
+            elif p.name == 'registration':
+                self.registration = self.mosaic.registration = p.value
+            elif p.name == 'correction_gain':
+                self.mosaic.correction_gain = p.value
+            elif p.name == 'max_correction_step':
+                self.mosaic.max_correction_step = p.value
             elif p.name == 'smooth_sigma':
                 self.smooth = self.mosaic.smooth_sigma = p.value
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
@@ -266,9 +258,12 @@ class MosaicNode(Node):
             self.pending.clear()
             self.ready.clear()
             self._last_img_stamp = None
-        if canvas:
-            with self._paint_lock:
+        with self._paint_lock:
+            if canvas:
                 self.mosaic.reset()
+            else:   # the correction belongs to the old session: start it again
+                self.mosaic.reset_correction()
+        if canvas:
             self._dirty = True
         self.resets += 1
         self.get_logger().warning(f'mosaic reset ({why}){"" if canvas else "; canvas kept"}')
@@ -389,13 +384,14 @@ class MosaicNode(Node):
             self.drops.drop('queue_full', f'more than {self.max_pending} frames waiting for '
                             f'orientation (newest frame {t:.3f} s, newest orientation '
                             f'{self.buffer.newest} s)')
-        self.pending.append((t + self.time_offset, rgb, time.monotonic()))
+        self.pending.append((t + self.time_offset, rgb, time.monotonic(),
+                             self._last_stamp_msg))
 
     def _process_pending(self):
         """Move frames whose orientation is known to the painter's queue (executor)."""
         with self._lock:
             while self.pending:
-                t, rgb, _arrived = self.pending[0]
+                t, rgb, _arrived, stamp = self.pending[0]
                 q, why = self.buffer.at(t)
                 if q is None and why in ('not_yet', 'empty'):
                     return    # wait (up to max_wait, see _expire_pending)
@@ -408,7 +404,7 @@ class MosaicNode(Node):
                     self.ready.popleft()
                     self.drops.drop('painter_busy', f'painting cannot keep up: more than '
                                     f'{self.max_backlog} frames waiting to be painted')
-                self.ready.append((rgb, q))
+                self.ready.append((rgb, q, stamp))
                 self._work.notify()
 
     def _expire_pending(self):
@@ -432,11 +428,11 @@ class MosaicNode(Node):
                     self._work.wait(0.5)
                 if self._stop_render:
                     return
-                rgb, q = self.ready.popleft()
+                rgb, q, stamp = self.ready.popleft()
             with self._paint_lock:
-                self._paint(rgb, q)
+                self._paint(rgb, q, stamp)
 
-    def _paint(self, rgb, q):
+    def _paint(self, rgb, q, stamp=None):
         try:
             cam = self._camera_for(rgb.shape[1], rgb.shape[0])
         except conv.BadImage as e:
@@ -454,6 +450,13 @@ class MosaicNode(Node):
         self.paint_time.add(time.perf_counter() - t0)
         self.frames_painted += 1
         self._dirty = True
+        if stamp is not None and self.mosaic.orientation is not None:
+            try:
+                self.pub_q.publish(conv.make_quaternion_stamped(stamp, self.world_frame,
+                                                                self.mosaic.orientation))
+            except Exception as e:  # context gone at shutdown: say so, go on
+                if not self._stop_render:
+                    self.get_logger().error(f'mosaic/orientation publish failed: {e}')
 
     # outputs --------------------------------------------------------------------
     def _publish(self):
@@ -541,8 +544,11 @@ class MosaicNode(Node):
             'orientation_callback_ms_p50_p99': '{:.3f} / {:.3f}'.format(
                 *self.orient_cb_time.percentiles((50, 99))),
             'blend': self.blend,
+            'registration': self.mosaic.registration,
             'heading_correction_deg': f'{np.degrees(self.mosaic.heading_correction):.3f}',
+            'correction_deg': f'{np.degrees(np.linalg.norm(self.mosaic.correction)):.3f}',
             'frames_registered': self.mosaic.registered,
+            **{f'registration_fallback_{r}': self.mosaic.registrar.counts[r] for r in REASONS},
         }
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -17,7 +17,7 @@ from .params import declare, declare_string_list, log_effective
 
 #: what the orientrack graph publishes
 DEFAULT_TOPICS = ['/imu/data', '/orientation', '/panorama', '/panorama/coverage',
-                  '/diagnostics']
+                  '/mosaic/orientation', '/diagnostics']
 
 
 class Recorder(Node):

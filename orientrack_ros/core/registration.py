@@ -1,0 +1,410 @@
+"""Image registration of a frame against the mosaic canvas: a rotation in all three angles.
+
+The camera turns about its centre, so a frame and the canvas differ by a rotation only.
+:class:`Registrar` renders the canvas content into the frame's camera at the prior
+orientation (the template), then aligns the frame to it with inverse-compositional
+Gauss-Newton on SO(3) (Szeliski & Shum 1997; Lovegrove & Davison 2010), coarse to fine
+over an image pyramid, with Huber weights and a brightness offset. The result is the
+world-frame rotation that moves the prior onto the orientation the image content says.
+
+Only canvas pixels first painted at least ``register_age`` frames before the frame are
+used (the *birth* map kept here): a chain of links to the frames just before would let
+small errors add up into a wander; older content (revisits) closes the drift.
+
+A measurement is refused, and counted by reason, when the overlap is small
+(``little_overlap``), the content has too little texture to fix all three angles
+(``low_texture``), the fit leaves the search range or does not converge (``diverged``) or
+too many pixels disagree (``large_residual``: moving content, a wrong prior).
+
+Conventions: those of :mod:`orientrack_ros.core.panorama` (camera matrix ``M`` maps world
+rays to the optical frame).
+"""
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._kernel import njit, prange
+
+REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual')
+
+
+@dataclass
+class RegistrationResult:
+    """One frame's registration: the world-frame correction or why there is none."""
+
+    ok: bool
+    reason: str = ''
+    rotvec: np.ndarray = field(default_factory=lambda: np.zeros(3))   #: world frame, rad
+    rms: float = float('nan')          #: grey levels, robust residual at the end
+    overlap: float = 0.0               #: fraction of template pixels usable
+    texture: float = 0.0               #: weakest-direction gradient energy, (grey/px)^2
+    inliers: float = 0.0               #: fraction of pixels within the Huber threshold
+
+
+@njit(cache=True, nogil=True)
+def mark_birth(wsum, birth, rows, cols, fidx):
+    """Birth map: the frame index that first painted each pixel (-1: never)."""
+    for ir in range(rows.shape[0]):
+        r = rows[ir]
+        for ic in range(cols.shape[0]):
+            c = cols[ic]
+            if birth[r, c] < 0 and wsum[r, c] > 0.0:
+                birth[r, c] = fidx
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def _render_canvas(acc, wsum, birth, max_idx, mt, xs, ys, cyl, out, valid):
+    """Grey canvas (feathered composite) seen along the rays of a pixel grid.
+
+    ``xs``/``ys`` (S, h, w): normalised optical coordinates of S sub-samples per pixel;
+    ``mt`` maps optical rays to world rays. A pixel is valid when every bilinear
+    neighbour of every sub-sample is painted and born at ``max_idx`` or earlier.
+    """
+    hc, wc = wsum.shape[0], wsum.shape[1]
+    n_s, h, w = xs.shape[0], xs.shape[1], xs.shape[2]
+    two_pi = 2.0 * math.pi
+    n_valid = 0
+    for i in prange(h):
+        for j in range(w):
+            tot = 0.0
+            ok = 1.0
+            for s in range(n_s):
+                x, y = xs[s, i, j], ys[s, i, j]
+                dx = mt[0, 0] * x + mt[0, 1] * y + mt[0, 2]
+                dy = mt[1, 0] * x + mt[1, 1] * y + mt[1, 2]
+                dz = mt[2, 0] * x + mt[2, 1] * y + mt[2, 2]
+                nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                az = math.atan2(dy, dx)
+                u = (0.5 - az / two_pi) * wc - 0.5
+                if cyl:
+                    hz = math.sqrt(dx * dx + dy * dy)
+                    if hz < 1e-9:
+                        ok = 0.0
+                        break
+                    v = hc / 2.0 - wc / two_pi * dz / hz - 0.5
+                else:
+                    v = (0.5 - math.asin(min(1.0, max(-1.0, dz / nrm))) / math.pi) * hc - 0.5
+                if v < 0.0 or v > hc - 1.0:
+                    ok = 0.0
+                    break
+                c0f = math.floor(u)
+                ax = u - c0f
+                c0 = int(c0f) % wc
+                c1 = (c0 + 1) % wc
+                r0 = min(int(v), hc - 2)
+                ay = v - r0
+                val = 0.0
+                for dr in range(2):
+                    r = r0 + dr
+                    wr = ay if dr == 1 else 1.0 - ay
+                    for dc in range(2):
+                        c = c1 if dc == 1 else c0
+                        ws = wsum[r, c]
+                        b = birth[r, c]
+                        if ws <= 0.0 or b < 0 or b > max_idx:
+                            ok = 0.0
+                        else:
+                            wc_ = ax if dc == 1 else 1.0 - ax
+                            val += wr * wc_ * (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (
+                                3.0 * ws)
+                if ok == 0.0:
+                    break
+                tot += val
+            if ok > 0.0:
+                out[i, j] = tot / n_s
+                valid[i, j] = 1.0
+                n_valid += 1
+            else:
+                out[i, j] = 0.0
+                valid[i, j] = 0.0
+    return n_valid
+
+
+@njit(cache=True, nogil=True)
+def _grey(rgb, out):
+    """Mean of the three channels (the canvas's grey) as float32."""
+    for i in range(rgb.shape[0]):
+        for j in range(rgb.shape[1]):
+            out[i, j] = (np.float32(rgb[i, j, 0]) + np.float32(rgb[i, j, 1])
+                         + np.float32(rgb[i, j, 2])) / np.float32(3.0)
+
+
+@njit(cache=True, nogil=True)
+def _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, beta, huber, hmat, bvec):
+    """One inverse-compositional Gauss-Newton step: normal equations of (omega, offset).
+
+    The frame ``img`` is warped by ``x' ~ K a K^-1 x`` onto the template grid. Returns
+    (pixels used, weighted squared residual sum, weight sum, inlier count).
+    """
+    h, w = tmpl.shape[0], tmpl.shape[1]
+    hi, wi = img.shape[0], img.shape[1]
+    for p in range(4):
+        bvec[p] = 0.0
+        for q in range(4):
+            hmat[p, q] = 0.0
+    n = 0
+    se = 0.0
+    sw = 0.0
+    inl = 0
+    jac = np.empty(4)
+    for i in range(h):
+        y = (i - cy) / fy
+        for j in range(w):
+            if mask[i, j] == 0:
+                continue
+            x = (j - cx) / fx
+            rx = a[0, 0] * x + a[0, 1] * y + a[0, 2]
+            ry = a[1, 0] * x + a[1, 1] * y + a[1, 2]
+            rz = a[2, 0] * x + a[2, 1] * y + a[2, 2]
+            if rz <= 1e-9:
+                continue
+            px = fx * rx / rz + cx
+            py = fy * ry / rz + cy
+            if px < 0.0 or py < 0.0 or px > wi - 1.0 or py > hi - 1.0:
+                continue
+            x0 = min(int(px), wi - 2)
+            y0 = min(int(py), hi - 2)
+            ax = px - x0
+            ay = py - y0
+            v = ((1 - ay) * ((1 - ax) * img[y0, x0] + ax * img[y0, x0 + 1])
+                 + ay * ((1 - ax) * img[y0 + 1, x0] + ax * img[y0 + 1, x0 + 1]))
+            e = v - tmpl[i, j] - beta
+            ae = abs(e)
+            wt = 1.0 if ae <= huber else huber / ae
+            if ae <= huber:
+                inl += 1
+            gxf = gx[i, j] * fx
+            gyf = gy[i, j] * fy
+            jac[0] = -gxf * x * y - gyf * (1.0 + y * y)
+            jac[1] = gxf * (1.0 + x * x) + gyf * x * y
+            jac[2] = -gxf * y + gyf * x
+            jac[3] = 1.0
+            for p in range(4):
+                bvec[p] += wt * jac[p] * e
+                for q in range(p, 4):
+                    hmat[p, q] += wt * jac[p] * jac[q]
+            n += 1
+            se += wt * e * e
+            sw += wt
+    for p in range(4):
+        for q in range(p):
+            hmat[p, q] = hmat[q, p]
+    return n, se, sw, inl
+
+
+def _expm(w):
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = math.sqrt(float(w @ w))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(th) / th * k + (1.0 - math.cos(th)) / th ** 2 * (k @ k)
+
+
+def _logm(r):
+    """Rotation vector of a rotation matrix."""
+    c = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
+    th = math.acos(c)
+    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if th < 1e-9:
+        return 0.5 * v
+    return th / (2.0 * math.sin(th)) * v
+
+
+class Registrar:
+    """Registers frames against a canvas (see the module docstring).
+
+    :param width: width of the finest pyramid level, px (the frame is box-filtered down
+        to it); ``levels`` levels, each half the previous.
+    :param iterations: Gauss-Newton iterations per level, coarsest first.
+    :param supersample: canvas samples per template pixel side (anti-aliasing).
+    :param huber: Huber threshold of the photometric residual, grey levels.
+    :param max_angle: largest correction accepted, rad (beyond: ``diverged``).
+    :param min_overlap: least fraction of the frame that must see old enough canvas.
+    :param min_texture: least gradient energy in the weakest rotation direction,
+        (grey levels / px)^2 (below: ``low_texture``).
+    :param min_inliers: least fraction of pixels within ``huber`` at the end.
+    :param tolerance: a level stops iterating when the update is below this, rad.
+    :param texture_rank: which eigenvalue (ascending) of the rotation normal matrix must
+        reach ``min_texture``: 0 all three directions, 2 at least one (the weak ones are
+        damped towards the prior).
+    """
+
+    def __init__(self, width=160, levels=3, iterations=(8, 6, 4), supersample=1, huber=12.0,
+                 max_angle=0.06, min_overlap=0.15, min_texture=4.0, min_inliers=0.5,
+                 tolerance=2e-5, texture_rank=0):
+        self.width = int(width)
+        self.levels = int(levels)
+        self.iterations = tuple(int(i) for i in iterations)
+        if len(self.iterations) < self.levels:
+            self.iterations = self.iterations + (self.iterations[-1],) * (
+                self.levels - len(self.iterations))
+        self.supersample = int(supersample)
+        self.huber = float(huber)
+        self.max_angle = float(max_angle)
+        self.min_overlap = float(min_overlap)
+        self.min_texture = float(min_texture)
+        self.min_inliers = float(min_inliers)
+        self.tolerance = float(tolerance)
+        self.texture_rank = int(texture_rank)
+        self._grid_key = None
+        self.counts = {r: 0 for r in REASONS}   #: refused measurements by reason
+        self.accepted = 0
+        self.recent = 0   #: accepted against recent content (see ``recent_idx``)
+
+    def reset_counts(self):
+        """Zero the counters."""
+        self.counts = {r: 0 for r in REASONS}
+        self.accepted = 0
+        self.recent = 0
+
+    def _grid(self, cam):
+        key = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+        if key == self._grid_key:
+            return
+        s0 = max(1.0, cam.width / float(self.width))
+        w0 = max(8, int(round(cam.width / s0)))
+        h0 = max(8, int(round(cam.height / s0)))
+        sx, sy = cam.width / w0, cam.height / h0
+        ss = self.supersample
+        offs = (np.arange(ss) + 0.5) / ss - 0.5
+        jj, ii = np.meshgrid(np.arange(w0, dtype=float), np.arange(h0, dtype=float))
+        xs, ys = [], []
+        for oy in offs:
+            for ox in offs:
+                xs.append((sx * (jj + 0.5 + ox) - 0.5 - cam.cx) / cam.fx)
+                ys.append((sy * (ii + 0.5 + oy) - 0.5 - cam.cy) / cam.fy)
+        self._xs = np.ascontiguousarray(np.stack(xs))
+        self._ys = np.ascontiguousarray(np.stack(ys))
+        self._size0 = (w0, h0)
+        # level intrinsics: INTER_AREA to level 0, then pyrDown (pixel i -> 2i)
+        k = [(cam.fx / sx, cam.fy / sy, (cam.cx + 0.5) / sx - 0.5, (cam.cy + 0.5) / sy - 0.5)]
+        for _ in range(1, self.levels):
+            fx, fy, cx, cy = k[-1]
+            k.append((fx / 2, fy / 2, cx / 2, cy / 2))
+        self._k = k
+        self._grid_key = key
+
+    def register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection='equirectangular',
+                 recent_idx=None):
+        """Measure the world-frame rotation that aligns ``frame`` (prior ``m0``) to the canvas.
+
+        :param m0: 3x3 world-to-optical matrix of the prior orientation.
+        :param max_idx: use canvas pixels born at this frame index or earlier.
+        :param recent_idx: when that leaves too little overlap (the camera explores),
+            try again with pixels born at ``recent_idx`` or earlier (counted in
+            ``recent``); None: do not.
+        :returns: :class:`RegistrationResult` (also counted in ``counts``/``accepted``).
+        """
+        res = self._register(frame, cam, m0, acc, wsum, birth, max_idx, projection)
+        if (not res.ok and res.reason == 'little_overlap' and recent_idx is not None
+                and recent_idx > max_idx):
+            res = self._register(frame, cam, m0, acc, wsum, birth, recent_idx, projection)
+            if res.ok:
+                self.recent += 1
+        if res.ok:
+            self.accepted += 1
+        else:
+            self.counts[res.reason] += 1
+        return res
+
+    def _register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection):
+        import cv2
+        self._grid(cam)
+        w0, h0 = self._size0
+        tmpl = np.empty((h0, w0), np.float32)
+        valid = np.empty((h0, w0), np.float32)
+        n_valid = _render_canvas(acc, wsum, birth, int(max_idx), np.ascontiguousarray(m0.T),
+                                 self._xs, self._ys, projection == 'cylindrical', tmpl, valid)
+        overlap = n_valid / float(w0 * h0)
+        if overlap < self.min_overlap:
+            return RegistrationResult(False, 'little_overlap', overlap=overlap)
+        small = frame if (w0, h0) == (cam.width, cam.height) else cv2.resize(
+            frame, (w0, h0), interpolation=cv2.INTER_AREA)
+        grey = np.empty((h0, w0), np.float32)
+        _grey(small, grey)
+        imgs = [grey]
+        tmpls, valids = [tmpl], [valid]
+        for _ in range(1, self.levels):
+            imgs.append(cv2.pyrDown(imgs[-1]))
+            tv = cv2.pyrDown(tmpls[-1] * valids[-1])
+            vv = cv2.pyrDown(valids[-1])
+            ok = vv > 0.999
+            tmpls.append(np.where(ok, tv / np.maximum(vv, 1e-6), 0.0).astype(np.float32))
+            valids.append(ok.astype(np.float32))
+        a = np.eye(3)
+        beta = 0.0
+        hmat = np.empty((4, 4))
+        bvec = np.empty(4)
+        texture = inl_frac = rms = 0.0
+        kern = np.ones((3, 3), np.uint8)
+        for lev in range(self.levels - 1, -1, -1):
+            fx, fy, cx, cy = self._k[lev]
+            t = tmpls[lev]
+            gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+            gy = cv2.Sobel(t, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+            mask = cv2.erode(valids[lev].astype(np.uint8), kern)
+            if mask.sum() < 30:
+                continue
+            for _ in range(self.iterations[self.levels - 1 - lev]):
+                n, se, sw, inl = _gn_accumulate(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy,
+                                                beta, self.huber, hmat, bvec)
+                if n < 30:
+                    return RegistrationResult(False, 'little_overlap', overlap=overlap)
+                # damping of the weak directions only (less gradient energy than
+                # min_texture): they keep the prior instead of fitting noise (a blank sky
+                # fixes no roll); the well-determined ones stay unbiased
+                thr = self.min_texture * n * fx * fx
+                ev, vec = np.linalg.eigh(hmat[:3, :3])
+                damp = np.zeros((4, 4))
+                damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
+                damp[3, 3] = 1e-9
+                try:
+                    d = np.linalg.solve(hmat + damp, bvec)
+                except np.linalg.LinAlgError:
+                    return RegistrationResult(False, 'low_texture', overlap=overlap)
+                if not np.all(np.isfinite(d)):
+                    return RegistrationResult(False, 'diverged', overlap=overlap)
+                a = a @ _expm(d[:3]).T
+                beta += d[3]
+                if float(d[:3] @ d[:3]) < self.tolerance ** 2:
+                    break
+            if lev == 0:
+                ev = np.linalg.eigvalsh(hmat[:3, :3])
+                texture = float(ev[self.texture_rank]) / (max(n, 1) * fx * fx)
+                inl_frac = inl / max(n, 1)
+                rms = math.sqrt(se / max(sw, 1e-9))
+        # a maps prior optical rays to true optical rays: M_true = a M0, and the
+        # world-frame correction is M0^T a^T M0 = exp(-M0^T log(a))
+        rot = -m0.T @ _logm(a)
+        ang = float(np.linalg.norm(rot))
+        base = RegistrationResult(False, '', rot, rms, overlap, texture, inl_frac)
+        if not math.isfinite(ang) or ang > self.max_angle:
+            base.reason = 'diverged'
+        elif texture < self.min_texture:
+            base.reason = 'low_texture'
+        elif inl_frac < self.min_inliers:
+            base.reason = 'large_residual'
+        else:
+            base.ok = True
+        return base
+
+
+def warm_up():
+    """Compile this module's kernels (tiny inputs, every signature the mosaic uses)."""
+    acc = np.zeros((8, 16, 3), np.float32)
+    wsum = np.ones((8, 16), np.float32)
+    birth = np.zeros((8, 16), np.int32)
+    mark_birth(wsum, birth, np.arange(8, dtype=np.int64), np.arange(16, dtype=np.int64), 0)
+    xs = np.zeros((1, 2, 2))
+    out = np.empty((2, 2), np.float32)
+    valid = np.empty((2, 2), np.float32)
+    for cyl in (False, True):
+        _render_canvas(acc, wsum, birth, 0, np.eye(3), xs, xs, cyl, out, valid)
+    _grey(np.zeros((2, 2, 3), np.uint8), out)
+    img = np.zeros((4, 4), np.float32)
+    g = np.zeros((4, 4), np.float32)
+    _gn_accumulate(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5,
+                   0.0, 1.0, np.empty((4, 4)), np.empty(4))
