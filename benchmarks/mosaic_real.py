@@ -64,7 +64,8 @@ def score(r, rec, photo):
                              S.world_alignment(r.q[ok], g[ok]))
     e = orientation_errors(r.q[ok], g[ok])
     e0 = orientation_errors(r.q_prior[ok], g[ok])
-    return psnr, ssim, e, e0, 1e3 * float(np.median(r.paint_time)), float(r.coverage.mean())
+    return (psnr, ssim, e, e0, 1e3 * float(np.median(r.paint_time)),
+            1e3 * float(np.median(r.paint_cpu)), float(r.coverage.mean()))
 
 
 def run_nodes(bag, out, domain):
@@ -98,8 +99,8 @@ def main():
     photo = load_image_rgb(a.scene)
     os.makedirs(a.out, exist_ok=True)
     rows = a.rows.split(',')
-    print(f'| set | row | PSNR dB | SSIM | coverage | mosaic err total / incl / heading | '
-          f'UKF err total / incl / heading | p50 ms/frame |')
+    print('| set | row | PSNR dB | SSIM | coverage | painted orientation err total / incl / '
+          'heading | UKF err total / incl / heading | p50 ms/frame wall / CPU |')
     print('|---|---|---|---|---|---|---|---|')
     summary = {}
     for n in a.sets.split(','):
@@ -119,12 +120,13 @@ def main():
             else:
                 r = S.stitch(rec, np.where(both[:, None], q_imu, np.nan), blend='two_band',
                              registration=mode)
-            psnr, ssim, e, e0, p50, cov = score(r, rec, photo)
+            psnr, ssim, e, e0, p50, c50, cov = score(r, rec, photo)
             summary.setdefault(row, []).append((psnr, ssim, e.row(), e0.row()))
             err = ('-' if mode is None else
                    f'{e.total:.2f} / {e.inclination:.2f} / {e.heading:.2f}')
             print(f'| {n} | {name} | {psnr:.2f} | {ssim:.3f} | {100 * cov:.1f} % | {err} | '
-                  f'{e0.total:.2f} / {e0.inclination:.2f} / {e0.heading:.2f} | {p50:.1f} |',
+                  f'{e0.total:.2f} / {e0.inclination:.2f} / {e0.heading:.2f} | {p50:.1f} / '
+                  f'{c50:.1f} |',
                   flush=True)
             if a.png:
                 save_panorama(os.path.join(a.out, f'ese{n}_{row}.png'), r.panorama, r.coverage)

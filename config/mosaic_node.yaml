@@ -6,6 +6,8 @@ mosaic_node:
     blend: 'two_band'
     # orientation history kept, s [0.1, 3600.0] (read-only)
     buffer_length: 10.0
+    # fraction of each measured orientation residual applied to the correction [0.0, 1.0]
+    correction_gain: 1.0
     # intrinsic cx, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]
     cx: 0.0
     # intrinsic cy, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]
@@ -18,10 +20,6 @@ mosaic_node:
     fx: 0.0
     # intrinsic fy, px (0: from camera_info or hfov_deg) [0.0, 1000000.0]
     fy: 0.0
-    # heading residuals smaller than this (canvas px) are treated as registration noise [0.0, 100.0]
-    heading_deadband: 0.0
-    # fraction of each measured heading residual applied [0.0, 1.0]
-    heading_gain: 0.5
     # canvas height, px [8, 16384] (read-only)
     height: 1024
     # horizontal field of view when neither camera_info nor fx/fy is available, deg [1.0, 179.0]
@@ -32,8 +30,8 @@ mosaic_node:
     image_reliability: 'auto'
     # frames waiting for the painter at most; more are dropped (oldest first): a slow mosaic sheds frames instead of lagging [1, 1000]
     max_backlog: 3
-    # largest heading correction per frame, rad [0.0, 0.1]
-    max_heading_step: 0.005
+    # largest change of the correction per frame, rad [0.0, 0.5]
+    max_correction_step: 0.05
     # orientations further apart than this (s) are not interpolated between [0.0001, 10.0] (read-only)
     max_interp_gap: 0.1
     # frames waiting at most; more are dropped (oldest first) [1, 1000]
@@ -46,10 +44,12 @@ mosaic_node:
     projection: 'equirectangular'
     # panorama publication rate, Hz [0.01, 100.0] (read-only)
     publish_rate: 1.0
-    # register each frame against the canvas and track a heading correction (hides the heading drift an IMU without magnetometer has) (read-only)
-    refine_heading: true
-    # register only against canvas pixels painted this many frames ago or earlier [1, 100000] (read-only)
+    # when too little canvas is register_age frames old (the camera explores), register against content first painted this many frames ago (0: never) [0, 100000] (read-only)
+    recent_age: 3
+    # register only against canvas pixels first painted this many frames ago or earlier [1, 100000] (read-only)
     register_age: 15
+    # register each frame against the canvas and track a world-frame orientation correction: rotation (all three angles), heading (about world z only) or off
+    registration: 'rotation'
     # clear the canvas too when time jumps back (bag loop)
     reset_canvas_on_time_jump: true
     # save the panorama when the node stops

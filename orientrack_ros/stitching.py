@@ -117,7 +117,8 @@ class StitchResult:
     t: np.ndarray                 #: (K,) stamps of the painted frames
     q: np.ndarray                 #: (K, 4) orientations they were painted at
     q_prior: np.ndarray           #: (K, 4) the input orientations
-    paint_time: np.ndarray        #: (K,) s per Mosaic.add (registration included)
+    paint_time: np.ndarray        #: (K,) s per Mosaic.add (registration included), wall
+    paint_cpu: np.ndarray         #: (K,) s of CPU (all threads of the process) per add
     mosaic: object
 
 
@@ -132,17 +133,18 @@ def stitch(rec, q_frames, **mosaic_args):
     ok = np.all(np.isfinite(q_frames), axis=1)
     if not ok.any():
         raise OrientrackError('no frame has an orientation')
-    ts, qs, qp, dt = [], [], [], []
+    ts, qs, qp, dt, cpu = [], [], [], [], []
     for k in np.nonzero(ok)[0]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         mosaic.add(rec.frames[k], q_frames[k], rec.cam)
         dt.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         ts.append(rec.frame_t[k])
         qs.append(mosaic.orientation)
         qp.append(quat.normalize(q_frames[k]))
     pano, cov = mosaic.render()
     return StitchResult(pano, cov, np.array(ts), np.array(qs), np.array(qp), np.array(dt),
-                        mosaic)
+                        np.array(cpu), mosaic)
 
 
 def psnr_ssim(pano, cov, reference, rotation=None):

@@ -161,3 +161,29 @@ def test_broad_import(tmp_path):
     assert first[0] == 1000 * 10 ** 9                      # record time = stamp
     assert 1e-6 < np.linalg.norm([mag.magnetic_field.x, mag.magnetic_field.y,
                                   mag.magnetic_field.z]) < 1e-4   # tesla
+
+
+@pytest.mark.skipif(not os.path.isdir(ESE), reason='ESE 650 data not present')
+def test_ese650_scene_renders_frames_along_vicon(tmp_path):
+    from orientrack_ros.core import panorama as P
+    from orientrack_ros.core.calibration import interpolate_quat
+    from orientrack_ros.stitching import read_recording
+    scene = P.procedural_scene(1024, 512, seed=2)
+    s = importers.import_ese650(os.path.join(ESE, 'imu', 'imuRaw3.mat'), tmp_path / 'b',
+                                scene=scene, scene_rate=2.0, scene_noise=0)
+    rec = read_recording(tmp_path / 'b')
+    n = rec.frame_t.shape[0]
+    assert s.counts['/camera/image_raw'] == n == s.counts['/camera/camera_info'] > 50
+    assert np.allclose(np.diff(rec.frame_t), 0.5)                 # 2 Hz
+    assert rec.frames[0].shape == (240, 320, 3)
+    assert rec.cam.fx == pytest.approx(160 / np.tan(np.radians(30)))
+    # a frame is the view of the scene at the Vicon orientation at its stamp
+    k = n // 2
+    q = interpolate_quat(rec.gt_t, rec.gt_q, rec.frame_t[k:k + 1])[0]
+    ref = P.ViewRenderer(scene, rec.cam, supersample=2).render(q)
+    assert np.abs(ref.astype(int) - rec.frames[k]).mean() < 1.0
+    with pytest.raises(importers.OrientrackError, match='Vicon'):
+        d = tmp_path / 'novicon' / 'imu'
+        d.mkdir(parents=True)
+        shutil.copy(os.path.join(ESE, 'imu', 'imuRaw3.mat'), d / 'imuRaw3.mat')
+        importers.import_ese650(str(d / 'imuRaw3.mat'), tmp_path / 'c', scene=scene)

@@ -69,6 +69,7 @@ def mosaic(tmp_path):
     g = {'node': node, 'peer': peer, 'tmp': tmp_path,
          'pano': peer.collect(Image, 'panorama', LATCHED),
          'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+         'mq': peer.collect(QuaternionStamped, 'mosaic/orientation', RELIABLE),
          'q': peer.node.create_publisher(QuaternionStamped, 'orientation', RELIABLE),
          'img': peer.node.create_publisher(Image, 'camera/image_raw', RELIABLE)}
     assert peer.wait_for_subscriber(g['img']) and peer.wait_for_subscriber(g['q']), \
@@ -119,6 +120,36 @@ def test_panorama_from_orientation_and_frames(mosaic):
     late = g['peer'].collect(Image, 'panorama', LATCHED)
     assert g['peer'].wait_for(lambda: late, 5)
     assert diag(g)['dropped'] == '0'
+
+
+def test_mosaic_orientation_is_published_per_painted_frame_and_corrects_the_input(mosaic):
+    """An orientation input 0.5 deg off in tilt and heading after the first second."""
+    g = mosaic
+    scene = P.procedural_scene(W, H, seed=3)
+    off = quat.from_rotvec(np.radians([0.0, 0.5, 0.5]))
+    n1 = feed(g, 100.0, 101.5, scene)
+    ts = np.arange(101.5, 104.0, 0.01)
+    tf = np.round(np.arange(101.513, 103.98, 0.1), 6)
+    for t in ts:
+        g['q'].publish(q_msg(t, quat.multiply(off, trajectory(np.array([t]))[0])))
+        for f in tf[(tf > t - 0.01) & (tf <= t)]:
+            view = P.render_view(scene, trajectory(np.array([f]))[0], CAM, supersample=1)
+            g['img'].publish(img_msg(f, view))
+        time.sleep(0.002)
+    n = n1 + tf.shape[0]
+    assert g['peer'].wait_for(lambda: len(g['mq']) == n, 15), (len(g['mq']), n, diag(g))
+    stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in g['mq']])
+    assert np.all(np.diff(stamps) > 0) and g['mq'][0].header.frame_id == 'odom'
+    assert np.allclose(stamps[n1:], tf, atol=1e-6)          # at the frame stamps
+    q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                  for m in g['mq']])
+    from orientrack_ros.core.metrics import error_angles
+    err = np.degrees(error_angles(q, trajectory(stamps))[:, 0])
+    # the input's 0.7 deg error is registered away (the painted frames are consistent)
+    assert np.median(err[-10:]) < 0.2, err
+    d = diag(g)
+    assert int(d['frames_registered']) > 10 and 'registration_fallback_low_texture' in d
+    assert float(d['correction_deg']) > 0.4
 
 
 def test_bad_images_are_counted_by_reason_and_good_ones_still_work(mosaic):
@@ -199,14 +230,15 @@ def test_sigterm_saves_the_panorama(mosaic):
 WARM_UP_CHECK = r'''
 import numpy as np
 from numba.core.registry import CPUDispatcher
-from orientrack_ros.core import _kernel, panorama as P, quaternion as quat, ukf
+from orientrack_ros.core import _kernel, panorama as P, quaternion as quat, registration, ukf
 from orientrack_ros.nodes.mosaic_node import warm_up
 
 def signatures():
-    return {(m.__name__, n): list(d.signatures) for m in (P, _kernel)
+    return {(m.__name__, n): list(d.signatures) for m in (P, _kernel, registration)
             for n, d in vars(m).items() if isinstance(d, CPUDispatcher)}
 
-nodes = [P.Mosaic(2048, 1024, 'equirectangular', b, refine_heading=True) for b in P.BLENDS]
+nodes = [P.Mosaic(2048, 1024, 'equirectangular', b, registration='rotation')
+         for b in P.BLENDS]
 warm_up(nodes[0])
 f = ukf.OrientationUKF()
 f.warm_up()

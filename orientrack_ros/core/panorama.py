@@ -31,8 +31,8 @@ PROJECTIONS = ('equirectangular', 'cylindrical')
 BLENDS = ('overwrite', 'feather', 'two_band')
 REGISTRATIONS = ('off', 'heading', 'rotation')
 #: defaults of the tracked correction (chosen by cross-validation over recordings)
-CORRECTION_GAIN = 0.7
-MAX_CORRECTION_STEP = 0.01   # rad per frame
+CORRECTION_GAIN = 1.0
+MAX_CORRECTION_STEP = 0.05   # rad per frame
 RECENT_AGE = 3
 
 

@@ -14,7 +14,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
 from ..core.panorama import (BLENDS, CORRECTION_GAIN, MAX_CORRECTION_STEP, PROJECTIONS,
-                             R_BODY_OPTICAL, REGISTRATIONS, Camera, Mosaic)
+                             RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera, Mosaic)
 from ..core.registration import REASONS
 from ..core.registration import warm_up as registration_warm_up
 from ..core.sync import GapCounter, OrientationBuffer
@@ -75,6 +75,10 @@ class MosaicNode(Node):
         h_age = declare(self, 'register_age', 15, 'register only against canvas pixels '
                         'first painted this many frames ago or earlier', 1, 100000,
                         read_only=True)
+        r_age = declare(self, 'recent_age', RECENT_AGE, 'when too little canvas is '
+                        'register_age frames old (the camera explores), register against '
+                        'content first painted this many frames ago (0: never)', 0, 100000,
+                        read_only=True)
         self.source = declare(self, 'orientation_source', 'orientation',
                               "'orientation' (QuaternionStamped on orientation) or 'imu' "
                               '(sensor_msgs/Imu on imu/data)', read_only=True)
@@ -128,7 +132,7 @@ class MosaicNode(Node):
             self.mosaic = Mosaic(p['width'], p['height'], p['projection'], self.blend,
                                  extrinsic, self.smooth, registration=self.registration,
                                  correction_gain=c_gain, max_correction_step=c_step,
-                                 register_age=h_age)
+                                 register_age=h_age, recent_age=r_age)
         except (OrientrackError, ValueError) as e:
             raise SystemExit(f'bad mosaic parameters: {e}') from None
         self.buffer = OrientationBuffer(span, max_gap=gap)
@@ -195,7 +199,7 @@ class MosaicNode(Node):
         steady_timer(self, 0.05, self._expire_pending)
         log_effective(self, ['width', 'height', 'projection', 'blend', 'smooth_sigma',
                              'registration', 'correction_gain', 'max_correction_step',
-                             'register_age',
+                             'register_age', 'recent_age',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
                              'max_backlog',
@@ -224,7 +228,8 @@ class MosaicNode(Node):
                                      self.smooth, registration=m.registration,
                                      correction_gain=m.correction_gain,
                                      max_correction_step=m.max_correction_step,
-                                     register_age=m.register_age)
+                                     register_age=m.register_age,
+                                     recent_age=m.recent_age)
                 self.get_logger().info(f'blend set to {p.value}: canvas cleared')
             elif p.name == 'registration':
                 self.registration = self.mosaic.registration = p.value
