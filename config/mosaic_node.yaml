@@ -31,7 +31,7 @@ mosaic_node:
     # frames waiting for the painter at most; more are dropped (oldest first): a slow mosaic sheds frames instead of lagging [1, 1000]
     max_backlog: 3
     # largest change of the correction per frame, rad [0.0, 0.5]
-    max_correction_step: 0.05
+    max_correction_step: 0.25
     # orientations further apart than this (s) are not interpolated between [0.0001, 10.0] (read-only)
     max_interp_gap: 0.1
     # frames waiting at most; more are dropped (oldest first) [1, 1000]

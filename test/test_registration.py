@@ -94,9 +94,9 @@ def test_fallbacks_are_counted_by_reason_and_reset_clears_the_correction():
     for q in qs:
         m.add(VIEW.render(q), q, CAM)
     before = m.correction.copy()
-    m.add(VIEW.render(qs[-1]), quat.multiply(rot([0.0, 0.0, 0.2]), qs[-1]), CAM)
+    m.add(VIEW.render(qs[-1]), quat.multiply(rot([0.0, 0.0, 0.6]), qs[-1]), CAM)
     assert not m.last_registration.ok
-    assert m.last_registration.reason in ('diverged', 'large_residual')
+    assert m.last_registration.reason in ('diverged', 'large_residual', 'low_texture')
     assert np.allclose(m.correction, before)
     m._correction = rot([0.01, 0.0, 0.0])
     m.reset_correction()

@@ -32,7 +32,7 @@ BLENDS = ('overwrite', 'feather', 'two_band')
 REGISTRATIONS = ('off', 'heading', 'rotation')
 #: defaults of the tracked correction (chosen by cross-validation over recordings)
 CORRECTION_GAIN = 1.0
-MAX_CORRECTION_STEP = 0.05   # rad per frame
+MAX_CORRECTION_STEP = 0.25   # rad per frame
 RECENT_AGE = 3
 
 

@@ -232,8 +232,8 @@ class Registrar:
         damped towards the prior).
     """
 
-    def __init__(self, width=160, levels=3, iterations=(8, 6, 4), supersample=1, huber=12.0,
-                 max_angle=0.06, min_overlap=0.15, min_texture=4.0, min_inliers=0.5,
+    def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 4), supersample=1,
+                 huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.5,
                  tolerance=2e-5, texture_rank=0):
         self.width = int(width)
         self.levels = int(levels)
