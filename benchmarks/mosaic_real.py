@@ -124,9 +124,10 @@ def main():
             summary.setdefault(row, []).append((psnr, ssim, e.row(), e0.row()))
             err = ('-' if mode is None else
                    f'{e.total:.2f} / {e.inclination:.2f} / {e.heading:.2f}')
+            ukf = ('-' if mode is None else
+                   f'{e0.total:.2f} / {e0.inclination:.2f} / {e0.heading:.2f}')
             print(f'| {n} | {name} | {psnr:.2f} | {ssim:.3f} | {100 * cov:.1f} % | {err} | '
-                  f'{e0.total:.2f} / {e0.inclination:.2f} / {e0.heading:.2f} | {p50:.1f} / '
-                  f'{c50:.1f} |',
+                  f'{ukf} | {p50:.1f} / {c50:.1f} |',
                   flush=True)
             if a.png:
                 save_panorama(os.path.join(a.out, f'ese{n}_{row}.png'), r.panorama, r.coverage)
@@ -142,6 +143,10 @@ def main():
                   f'{e.heading:.2f} | | |', flush=True)
     print()
     for row, v in summary.items():
+        if row == 'vicon':
+            v = np.array([[p, s] for p, s, _, _ in v])
+            print(f'mean {ROWS[row][0]}: PSNR {v[:, 0].mean():.2f} dB, SSIM {v[:, 1].mean():.3f}')
+            continue
         v = np.array([[p, s, *e, *e0] for p, s, e, e0 in v])
         print(f'mean {ROWS[row][0]}: PSNR {v[:, 0].mean():.2f} dB, SSIM {v[:, 1].mean():.3f}, '
               f'mosaic err {v[:, 2].mean():.2f} / {v[:, 3].mean():.2f} / {v[:, 4].mean():.2f}, '

@@ -2,7 +2,7 @@
 
 Rows (all with the same tracked correction and content rules, only the measurement differs):
 
-* ``dense GN, 3-level pyramid``: the Registrar as the node uses it;
+* ``dense GN, 4-level pyramid``: the Registrar as the node uses it;
 * ``dense GN, one level``: the same without the pyramid (160 px, 12 iterations);
 * ``dense GN, supersampled template``: template with 2x2 canvas samples per pixel;
 * ``features + RANSAC rotation``: Shi-Tomasi corners of the template, pyramidal
@@ -89,14 +89,14 @@ class FeatureRegistrar(Timed):
 
         a_, b_ = rays(pts[ok, 0]), rays(nxt[ok, 0])   # template rays, frame rays
         rng = np.random.default_rng(0)
-        best, best_in = None, None
+        best_in = None
         tol = 1.0 / fx                               # 1 px
         for _ in range(60):
             i = rng.choice(len(a_), 3, replace=False)
             rot = _kabsch(a_[i], b_[i])
             inl = np.linalg.norm(a_ @ rot.T - b_, axis=1) < tol
             if best_in is None or inl.sum() > best_in.sum():
-                best, best_in = rot, inl
+                best_in = inl
         if best_in.sum() < max(8, self.min_inliers * len(a_)):
             return R.RegistrationResult(False, 'large_residual', overlap=overlap)
         a = _kabsch(a_[best_in], b_[best_in])        # template optical -> frame optical
@@ -115,7 +115,7 @@ def _kabsch(a, b):
 
 
 VARIANTS = [
-    ('dense GN, 3-level pyramid (node)', lambda: Timed(), {}),
+    ('dense GN, 4-level pyramid (node)', lambda: Timed(), {}),
     ('dense GN, one level', lambda: Timed(levels=1, iterations=(12,)), {}),
     ('dense GN, supersampled template', lambda: Timed(supersample=2), {}),
     ('features + RANSAC rotation', lambda: FeatureRegistrar(), {}),
