@@ -34,7 +34,7 @@ def views(scene, cam, n, seed=0):
 
 
 def time_ours(frames, cam, blend, refine=False):
-    m = P.Mosaic(blend=blend, refine_heading=refine)
+    m = P.Mosaic(blend=blend, registration='rotation' if refine else 'off')
     m.add(frames[0][1], frames[0][0], cam)   # compile
     m.reset()
     ts = []
@@ -83,7 +83,7 @@ def main(argv=None):
         img, cov = m.render()
         err = img[cov].astype(float) - ref[cov].astype(float)
         psnr = 10 * np.log10(255.0 ** 2 / np.mean(err ** 2))
-        name = blend + (' + refine_heading (node default)' if refine else '')
+        name = blend + (' + registration rotation (node default)' if refine else '')
         print(f'| orientrack {name} | {np.median(ts) * 1e3:.2f} | '
               f'{np.percentile(ts, 90) * 1e3:.2f} | {psnr:.1f} dB | {cov.mean():.2f} |')
         if blend == 'two_band' and refine:
