@@ -96,7 +96,7 @@ def read_recording(path, hfov_deg=60.0, progress=None):
 
 
 def imu_orientation_at_frames(rec, init_window=1.0):
-    """The UKF's orientation (causal, as ukf_node publishes it) slerped at the frame stamps.
+    """Return the UKF's orientation (causal, as ukf_node publishes it) at the frame stamps.
 
     Frames in the filter's first ``init_window`` s (no output from the node) get NaN.
     """
@@ -199,7 +199,7 @@ def world_alignment(q, gt):
 
 
 def heading_aligned(q, gt):
-    """q with the constant world-heading offset to ground truth removed (as evaluate does)."""
+    """Remove the constant world-heading offset of q to ground truth (as evaluate does)."""
     from .core.metrics import align
     ok = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(gt), axis=1)
     yaw, _ = align(quat.normalize(q[ok]), quat.normalize(gt[ok]))
