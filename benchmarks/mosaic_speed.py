@@ -56,7 +56,7 @@ def misregistered_pan(scene, cam, n, px_error, seed=0):
 
 
 def time_ours(frames, cam, blend, refine=False, **kw):
-    m = P.Mosaic(blend=blend, refine_heading=refine, **kw)
+    m = P.Mosaic(blend=blend, registration='rotation' if refine else 'off', **kw)
     m.add(frames[0][1], frames[0][0], cam)   # compile
     m.render()
     m.reset()
@@ -112,7 +112,7 @@ def main(argv=None):
     for blend, refine in rows:
         ts, tr, m = time_ours(frames, cam, blend, refine)
         img, cov = m.render()
-        name = blend + (' + refine_heading' if refine else '')
+        name = blend + (' + registration rotation' if refine else '')
         name += ' (node default)' if refine and blend == 'two_band' else ''
         print(f'| orientrack {name} | {np.median(ts) * 1e3:.2f} | '
               f'{np.percentile(ts, 90) * 1e3:.2f} | {tr * 1e3:.1f} | '
