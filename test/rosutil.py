@@ -15,6 +15,11 @@ VENV_BIN = os.path.dirname(sys.executable)
 #: every NodeProcess started and not yet stopped (conftest stops leftovers after a test)
 RUNNING = []
 
+#: waits for a condition are this many times longer than the figure a test names: they end
+#: as soon as the condition holds, so a fast machine loses nothing, and a machine several
+#: times slower (or loaded) still passes (ORIENTRACK_TEST_TIMEOUT_SCALE overrides)
+TIMEOUT_SCALE = float(os.environ.get('ORIENTRACK_TEST_TIMEOUT_SCALE', '5'))
+
 
 class NodeProcess(Proc):
     """:class:`orientrack_ros.demo.Proc`, registered so a failed test cannot leak it."""
@@ -58,8 +63,8 @@ class Spinner:
         return out
 
     def wait_for(self, predicate, timeout=20.0):
-        """Poll ``predicate`` until true; return its last value."""
-        end = time.time() + timeout
+        """Poll ``predicate`` until true (at most ``timeout`` x TIMEOUT_SCALE s); return it."""
+        end = time.time() + timeout * TIMEOUT_SCALE
         while time.time() < end:
             v = predicate()
             if v:
