@@ -91,6 +91,7 @@ def main():
     ap.add_argument('--domain', type=int,
                     default=int(os.environ.get('ORIENTRACK_TEST_DOMAIN_ID', '21')))
     ap.add_argument('--png', action='store_true', help='save every panorama in --out')
+    ap.add_argument('--blend', default='seam', help='blend of every row')
     a = ap.parse_args()
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ['ROS_DOMAIN_ID'] = str(a.domain)
@@ -116,9 +117,9 @@ def main():
             name, mode = ROWS[row]
             t0 = time.time()
             if mode is None:
-                r = S.stitch(rec, np.where(both[:, None], gt, np.nan), blend='two_band')
+                r = S.stitch(rec, np.where(both[:, None], gt, np.nan), blend=a.blend)
             else:
-                r = S.stitch(rec, np.where(both[:, None], q_imu, np.nan), blend='two_band',
+                r = S.stitch(rec, np.where(both[:, None], q_imu, np.nan), blend=a.blend,
                              registration=mode)
             psnr, ssim, e, e0, p50, c50, cov = score(r, rec, photo)
             summary.setdefault(row, []).append((psnr, ssim, e.row(), e0.row()))

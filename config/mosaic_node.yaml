@@ -3,7 +3,7 @@
 mosaic_node:
   ros__parameters:
     # blending: overwrite, feather, two_band, seam
-    blend: 'two_band'
+    blend: 'seam'
     # orientation history kept, s [0.1, 3600.0] (read-only)
     buffer_length: 10.0
     # fraction of each measured orientation residual applied to the correction [0.0, 1.0]

@@ -320,7 +320,8 @@ def build_parser():
                     help='panorama file (.png with alpha = coverage, or .jpg)')
     st.add_argument('--width', type=int, default=2048, help='canvas width (default 2048)')
     st.add_argument('--height', type=int, default=1024, help='canvas height (default 1024)')
-    st.add_argument('--blend', default='two_band', help='overwrite, feather or two_band')
+    st.add_argument('--blend', default='seam',
+                    help='overwrite, feather, two_band or seam (default seam)')
     st.add_argument('--registration', default='rotation',
                     help='rotation (default), heading or off')
     st.add_argument('--orientation', choices=['imu', 'ground-truth'], default='imu',

@@ -117,7 +117,7 @@ def _params(name):
 
 
 def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=None,
-              blend='two_band', log=print):
+              blend=None, log=print):
     """Replay ``bag`` through the graph, recording its outputs to ``out/output_bag``.
 
     :returns: dict with the recorded bag path, per-node exit codes and log paths.
@@ -138,9 +138,11 @@ def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=
     timeout = timeout or span / rate + 120.0
     sim = ['-p', 'use_sim_time:=true']
     consumers = ['--ros-args', '-p', 'input_reliability:=reliable', '-p', 'input_depth:=1000']
-    mosaic_args = ['-p', f'blend:={blend}', '-p', 'image_reliability:=reliable',
+    mosaic_args = ['-p', 'image_reliability:=reliable',
                    '-p', 'image_depth:=50', '-p', 'publish_rate:=1.0',
                    '-p', f'image_transport:={"compressed" if compressed else "raw"}']
+    if blend:   # else the node's default
+        mosaic_args += ['-p', f'blend:={blend}']
     replay_args = ['-p', f'bag:={os.path.abspath(bag)}', '-p', f'rate:={rate}',
                    '-p', f"wait_for_subscribers:=['/imu/data_raw', '{img_topic}']",
                    '-p', 'wait_timeout:=60.0']

@@ -209,12 +209,13 @@ def heading_aligned(q, gt):
     return out
 
 
-def stitch_bag(path, output, orientation='imu', registration='rotation', blend='two_band',
+def stitch_bag(path, output, orientation='imu', registration='rotation', blend=None,
                width=2048, height=1024, hfov_deg=60.0, progress=None):
     """``orientrack stitch``: paint a bag's frames, save the panorama; return a report text."""
     from .core.metrics import orientation_errors
-    from .core.panorama import BLENDS, REGISTRATIONS
+    from .core.panorama import BLENDS, DEFAULT_BLEND, REGISTRATIONS
     from .io.images import save_panorama
+    blend = DEFAULT_BLEND if blend is None else blend
     if blend not in BLENDS:
         raise OrientrackError(f'blend must be one of {BLENDS}, got {blend!r}')
     if registration not in REGISTRATIONS:

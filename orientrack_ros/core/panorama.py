@@ -31,6 +31,8 @@ R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 PROJECTIONS = ('equirectangular', 'cylindrical')
 BLENDS = ('overwrite', 'feather', 'two_band', 'seam')   # indices: blending's modes
+#: the blend of mosaic_node, the demo and offline stitching: no stripes under misregistration
+DEFAULT_BLEND = 'seam'
 REGISTRATIONS = ('off', 'heading', 'rotation')
 #: defaults of the tracked correction (chosen by cross-validation over recordings)
 CORRECTION_GAIN = 1.0

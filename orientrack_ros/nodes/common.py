@@ -5,6 +5,7 @@ Drop counting with throttled logs, latency statistics, the ``main()`` shape.
 
 import collections
 import math
+import os
 import signal
 import sys
 import time
@@ -132,7 +133,15 @@ def run_node(node_cls, args=None):
                 pass
             node.destroy_node()
         rclpy.try_shutdown()
-    return getattr(node, 'exit_code', code) or code
+    code = getattr(node, 'exit_code', code) or code
+    if node is not None and getattr(node, 'workers_alive', lambda: False)():
+        # a worker thread is still in a compiled kernel (a long paint or render): finalising
+        # the interpreter under it aborts the process ('terminate called without an active
+        # exception'); everything is saved and shut down, so leave at once
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def steady_timer(node, period, callback):

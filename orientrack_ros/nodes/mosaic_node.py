@@ -13,8 +13,9 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
-from ..core.panorama import (BLENDS, CORRECTION_GAIN, MAX_CORRECTION_STEP, PROJECTIONS,
-                             RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera, Mosaic)
+from ..core.panorama import (BLENDS, CORRECTION_GAIN, DEFAULT_BLEND, MAX_CORRECTION_STEP,
+                             PROJECTIONS, RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera,
+                             Mosaic)
 from ..core.registration import REASONS
 from ..core.registration import warm_up as registration_warm_up
 from ..core.sync import GapCounter, OrientationBuffer
@@ -63,7 +64,7 @@ class MosaicNode(Node):
         p['height'] = declare(self, 'height', 1024, 'canvas height, px', 8, 16384, True)
         p['projection'] = declare(self, 'projection', 'equirectangular',
                                   f'canvas projection: {", ".join(PROJECTIONS)}', read_only=True)
-        self.blend = declare(self, 'blend', 'two_band', f'blending: {", ".join(BLENDS)}')
+        self.blend = declare(self, 'blend', DEFAULT_BLEND, f'blending: {", ".join(BLENDS)}')
         self.smooth = declare(self, 'smooth_sigma', 0.0, 'Gaussian smoothing of the output, '
                               'px (0: none)', 0.0, 50.0)
         self.registration = declare(self, 'registration', 'rotation', 'register each frame '
@@ -586,14 +587,21 @@ class MosaicNode(Node):
                                              values)]
         self.pub_diag.publish(arr)
 
+    def workers_alive(self):
+        """Tell whether a worker thread is still inside a kernel (after :meth:`on_shutdown`)."""
+        return self._render_thread.is_alive() or self._paint_thread.is_alive()
+
     def on_shutdown(self):
         """Stop the render worker; save the panorama if configured."""
         self._stop_render = True
         self._render_request.set()
         with self._work:
             self._work.notify_all()
-        self._render_thread.join(5.0)
-        self._paint_thread.join(5.0)
+        # one budget for both workers: a frame or render in progress on a huge canvas (or a
+        # loaded machine) may outlast it; then run_node exits without finalising under them
+        deadline = time.monotonic() + 4.0
+        for worker in (self._render_thread, self._paint_thread):
+            worker.join(max(0.0, deadline - time.monotonic()))
         if self.save_on_shutdown:
             try:
                 path = self.save()
