@@ -82,7 +82,8 @@ def cmd_stitch(args):
     from .stitching import stitch_bag
     text = stitch_bag(args.bag, args.output, orientation=args.orientation,
                       registration=args.registration, blend=args.blend, width=args.width,
-                      height=args.height, hfov_deg=args.hfov, progress=_progress_fn('stitch'))
+                      height=args.height, hfov_deg=args.hfov, progress=_progress_fn('stitch'),
+                      smooth=not args.causal)
     print(text)
     return 0
 
@@ -327,6 +328,9 @@ def build_parser():
     st.add_argument('--orientation', choices=['imu', 'ground-truth'], default='imu',
                     help='prior orientation: the UKF on /imu/data_raw (default) or '
                     '/ground_truth/orientation (then registration is off)')
+    st.add_argument('--causal', action='store_true',
+                    help='prior from the causal UKF (as ukf_node) instead of the offline '
+                    'smoother')
     st.add_argument('--hfov', type=float, default=60.0,
                     help='horizontal FOV when the bag has no camera_info, deg')
     st.set_defaults(func=cmd_stitch)

@@ -95,16 +95,18 @@ def read_recording(path, hfov_deg=60.0, progress=None):
     return rec
 
 
-def imu_orientation_at_frames(rec, init_window=1.0):
+def imu_orientation_at_frames(rec, init_window=1.0, smooth=False):
     """Return the UKF's orientation (causal, as ukf_node publishes it) at the frame stamps.
 
     Frames in the filter's first ``init_window`` s (no output from the node) get NaN.
+    With ``smooth`` the offline smoother's orientation (forward UKF + backward RTS pass,
+    better than any causal estimate), for every frame.
     """
     from .core import estimate_orientation
     if rec.imu_t is None:
         raise OrientrackError(f'no {IMU_TOPIC} in the bag: no orientation for the frames')
-    q = estimate_orientation(rec.imu_t, rec.gyro, rec.accel)
-    keep = rec.imu_t - rec.imu_t[0] >= init_window
+    q = estimate_orientation(rec.imu_t, rec.gyro, rec.accel, smooth=smooth)
+    keep = rec.imu_t - rec.imu_t[0] >= (0.0 if smooth else init_window)
     return interpolate_quat(rec.imu_t[keep], q[keep], rec.frame_t)
 
 
@@ -210,8 +212,11 @@ def heading_aligned(q, gt):
 
 
 def stitch_bag(path, output, orientation='imu', registration='rotation', blend=None,
-               width=2048, height=1024, hfov_deg=60.0, progress=None):
-    """``orientrack stitch``: paint a bag's frames, save the panorama; return a report text."""
+               width=2048, height=1024, hfov_deg=60.0, progress=None, smooth=True):
+    """``orientrack stitch``: paint a bag's frames, save the panorama; return a report text.
+
+    The prior is the offline smoother's orientation (``smooth``) or the causal UKF's.
+    """
     from .core.metrics import orientation_errors
     from .core.panorama import BLENDS, DEFAULT_BLEND, REGISTRATIONS
     from .io.images import save_panorama
@@ -230,7 +235,8 @@ def stitch_bag(path, output, orientation='imu', registration='rotation', blend=N
             raise OrientrackError(f'{str(path)!r} has no {GT_TOPIC}')
         q, registration, source = gt, 'off', 'ground truth'
     else:
-        q, source = imu_orientation_at_frames(rec), 'the UKF on ' + IMU_TOPIC
+        q = imu_orientation_at_frames(rec, smooth=smooth)
+        source = ('the UKF + RTS smoother' if smooth else 'the causal UKF') + ' on ' + IMU_TOPIC
     r = stitch(rec, q, width=width, height=height, blend=blend, registration=registration)
     save_panorama(output, r.panorama, r.coverage)
     m = r.mosaic
@@ -249,7 +255,8 @@ def stitch_bag(path, output, orientation='imu', registration='rotation', blend=N
             lines += ['', 'orientation at the painted frames against ground truth, deg RMS '
                       'after heading alignment:', '| estimate | total | inclination | heading |',
                       '|---|---|---|---|']
-            for name, qq in (('painted (UKF + registration)', r.q), ('UKF', r.q_prior)):
+            prior = 'UKF + smoother' if smooth else 'UKF'
+            for name, qq in ((f'painted ({prior} + registration)', r.q), (prior, r.q_prior)):
                 e = orientation_errors(qq[ok], g[ok])
                 lines.append(f'| {name} | {e.total:.2f} | {e.inclination:.2f} | '
                              f'{e.heading:.2f} |')

@@ -28,7 +28,14 @@ def test_stitch_paints_a_bag_and_reports_coverage_and_errors(synth_bag, tmp_path
     assert png.shape == (512, 1024, 4)
     cov = (png[:, :, 3] == 255).mean()
     assert f'coverage {100 * cov:.1f} %' in text
-    assert 'registered' in text and '| painted (UKF + registration) |' in text
+    assert 'registered' in text and '| painted (UKF + smoother + registration) |' in text
+    rows = {ln.split('|')[1].strip(): [float(x) for x in ln.split('|')[2:5]]
+            for ln in text.splitlines() if ln.startswith('| painted') or ln.startswith('| UKF')}
+    assert rows['painted (UKF + smoother + registration)'][0] < rows['UKF + smoother'][0]
+    # --causal: the prior of the node (the causal UKF), registration still improves it
+    assert cli.main(['stitch', str(synth_bag), '-o', str(tmp_path / 'causal.png'), '--width',
+                     '1024', '--height', '512', '--causal']) == 0
+    text = capsys.readouterr().out
     rows = {ln.split('|')[1].strip(): [float(x) for x in ln.split('|')[2:5]]
             for ln in text.splitlines() if ln.startswith('| painted') or ln.startswith('| UKF')}
     assert rows['painted (UKF + registration)'][0] < rows['UKF'][0]
