@@ -20,6 +20,9 @@ $(VENV)/.deps: requirements.txt constraints.txt
 
 $(VENV)/.installed: $(VENV)/.deps $(SOURCES)
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+	# fill numba's cache in the installed package now (the nodes also start without it:
+	# they filter with the numpy reference while the kernel compiles in the background)
+	cd / && $(abspath $(PY)) -c 'from orientrack_ros.core.ukf import warm_up_kernels; warm_up_kernels()'
 	touch $@
 
 install: $(VENV)/.installed

@@ -125,12 +125,18 @@ def start_driver(code, args, env):
 
 
 def collect_diagnostics(node):
-    """Subscribe /diagnostics; return the dict {status name: {key: value}} it keeps fresh."""
+    """Subscribe /diagnostics; return the dict {status name: {key: value}} it keeps fresh.
+
+    Each status also has ``_message`` and ``_level`` (0 OK, 1 WARN, 2 ERROR).
+    """
     from diagnostic_msgs.msg import DiagnosticArray
     diags = {}
 
     def on_diag(msg):
         for st in msg.status:
             diags[st.name] = {kv.key: kv.value for kv in st.values}
+            diags[st.name]['_message'] = st.message
+            diags[st.name]['_level'] = int.from_bytes(st.level, 'little') if isinstance(
+                st.level, bytes) else int(st.level)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
     return diags

@@ -1,11 +1,19 @@
-"""Node benchmark: ukf_node fed at 1000 Hz from a publisher in another process.
+"""Node benchmark: ukf_node fed at ``--rate`` Hz from a publisher in another process.
 
 Starts ``ukf_node`` and a publisher process, both on localhost discovery in a domain of
-their own, for ``--seconds`` (default 60). Prints messages sent, received back on
-``imu/data``, drops, and the node's own receive-to-publish latency percentiles (from its
-``/diagnostics``), plus the end-to-end latency seen by this subscriber.
+their own, for ``--seconds`` (default 60). Prints messages sent, received by the node,
+the real loss (sent - received) against the loss the node infers from stamp gaps
+(``missing_input_samples``), drops, the node's own receive-to-publish latency
+percentiles (from its ``/diagnostics``), the end-to-end latency seen by this subscriber
+and the node's CPU time per sample.
 
-Run: ``.venv/bin/python benchmarks/node_rate.py --seconds 60``.
+Slow hardware is emulated with ``--cpu-quota 0.2``: the node runs in a cgroup (v1,
+``/sys/fs/cgroup/cpu/<unique group>``, needs root) limited to 20 % of one core, in
+slices of ``--cpu-period-ms``; the group is removed whatever happens.
+
+Run: ``.venv/bin/python benchmarks/node_rate.py --seconds 60``;
+``--cpu-quota 0.2 --stamps grid --best-effort`` for a slow board with a driver stamping
+on an exact grid and sensor-data QoS.
 """
 
 import argparse
@@ -23,22 +31,24 @@ from _common import collect_diagnostics  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 BIN = os.path.dirname(sys.executable)
+CGROUP_CPU = '/sys/fs/cgroup/cpu'
 
 PUBLISHER = r'''
 import sys, time, numpy as np, rclpy
 from sensor_msgs.msg import Imu
 from orientrack_ros.io.synth import SynthConfig, imu_samples
-rate, seconds = float(sys.argv[1]), float(sys.argv[2])
+rate, seconds, stamps = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
 d = imu_samples(SynthConfig(duration=min(seconds + 2, 3600), imu_rate=rate, seed=0))
 rclpy.init()
 node = rclpy.create_node('rate_publisher')
 pub = node.create_publisher(Imu, 'imu/data_raw', 10)
-end = time.time() + 20
+end = time.time() + 30
 while pub.get_subscription_count() < 1 and time.time() < end:
     time.sleep(0.05)
 time.sleep(1.0)
 n = int(rate * seconds)
 t0 = time.perf_counter()
+t0w = float(int(time.time()) + 1)
 msg = Imu()
 msg.header.frame_id = 'imu_link'
 for k in range(n):
@@ -49,9 +59,11 @@ for k in range(n):
             break
         if target - now > 0.0005:
             time.sleep(target - now - 0.0003)
-    ts = time.time()
-    msg.header.stamp.sec = int(ts)
-    msg.header.stamp.nanosec = int((ts - int(ts)) * 1e9)
+    # 'publish': the driver stamps at publish time (jitter, late samples catching up);
+    # 'grid': exact multiples of the period (a hardware-timed sensor)
+    ts = time.time() if stamps == 'publish' else t0w + k / rate
+    ns = int(round(ts * 1e9))
+    msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
     g, a = d['gyro'][k], d['accel'][k]
     msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = g.tolist()
     msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = a.tolist()
@@ -63,6 +75,191 @@ rclpy.shutdown()
 '''
 
 
+# ukf_node with cProfile on from the end of its constructor (start-up and kernel loading
+# left out) to its shutdown
+PROFILED_NODE = r'''
+import cProfile, sys, time
+from orientrack_ros.nodes import ukf_node as U
+out = sys.argv.pop(1)
+prof = cProfile.Profile(time.thread_time)  # CPU time of the main thread
+init = U.UkfNode.__init__
+def profiled_init(self, *a, **k):
+    init(self, *a, **k)
+    prof.enable()
+U.UkfNode.__init__ = profiled_init
+try:
+    U.main()
+finally:
+    prof.disable()
+    prof.dump_stats(out)
+'''
+
+
+class CpuQuota:
+    """A cgroup v1 CPU group of its own, limited to ``fraction`` of one core.
+
+    Processes started with :meth:`command` join it before they exec; :meth:`remove`
+    (also on exit from the ``with`` block) stops waiting for them and deletes it.
+    """
+
+    def __init__(self, fraction, period_ms):
+        self.path = os.path.join(CGROUP_CPU, f'orientrack_bench_{os.getpid()}_{time.time_ns()}')
+        os.mkdir(self.path)
+        try:
+            period = int(period_ms * 1000)
+            with open(os.path.join(self.path, 'cpu.cfs_period_us'), 'w') as f:
+                f.write(str(period))
+            with open(os.path.join(self.path, 'cpu.cfs_quota_us'), 'w') as f:
+                f.write(str(max(1000, int(period * fraction))))
+        except OSError:
+            self.remove()
+            raise
+
+    def command(self, argv):
+        """argv wrapped so that the process joins the group before it starts."""
+        procs = os.path.join(self.path, 'cgroup.procs')
+        return ['/bin/sh', '-c', f'echo $$ > {procs} && exec "$@"', 'sh', *argv]
+
+    def throttled(self):
+        """(periods throttled, s throttled) so far."""
+        vals = {}
+        with open(os.path.join(self.path, 'cpu.stat')) as f:
+            for line in f:
+                k, v = line.split()
+                vals[k] = int(v)
+        return vals.get('nr_throttled', 0), vals.get('throttled_time', 0) * 1e-9
+
+    def remove(self):
+        """Delete the group (its processes must have ended; waits up to 10 s)."""
+        end = time.time() + 10
+        while os.path.isdir(self.path):
+            try:
+                os.rmdir(self.path)
+            except OSError:
+                if time.time() > end:
+                    raise
+                time.sleep(0.1)
+
+    def __enter__(self):
+        """Return self."""
+        return self
+
+    def __exit__(self, *exc):
+        """Remove the group."""
+        self.remove()
+
+
+def thread_cpu(pid):
+    """{thread name: user + system CPU seconds} of a process's threads (summed by name)."""
+    out = {}
+    tick = os.sysconf('SC_CLK_TCK')
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            with open(f'/proc/{pid}/task/{tid}/stat') as f:
+                text = f.read()
+        except OSError:
+            continue
+        name = text[text.index('(') + 1:text.rindex(')')]
+        fields = text.rsplit(')', 1)[1].split()
+        name = 'main (Python)' if tid == str(pid) else name
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_seconds(pid):
+    """User + system CPU seconds of a process (all its threads) so far."""
+    with open(f'/proc/{pid}/stat') as f:
+        fields = f.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def run(args, quota):
+    """Run one benchmark; return the dict of figures it printed."""
+    import rclpy
+    from sensor_msgs.msg import Imu
+    extra = ['--ros-args', '-p', 'diagnostics_period:=0.5', *args.node_param]
+    if args.reliable:
+        extra += ['-p', 'input_reliability:=reliable', '-p', 'input_depth:=100']
+    if args.best_effort:
+        extra += ['-p', 'input_reliability:=best_effort']
+    argv = [os.path.join(BIN, 'ukf_node'), *extra]
+    if args.profile:
+        argv = [sys.executable, '-c', PROFILED_NODE, args.profile, *extra]
+    if quota is not None:
+        argv = quota.command(argv)
+    log = open(args.node_log, 'w') if args.node_log else subprocess.DEVNULL
+    node_p = subprocess.Popen(argv, start_new_session=True, stdout=log,
+                              stderr=subprocess.STDOUT)
+    pub_p = None
+    rclpy.init()
+    node = rclpy.create_node('rate_listener')
+    try:
+        lat = []
+
+        def on_imu(m):
+            lat.append(time.time() - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
+        node.create_subscription(Imu, 'imu/data', on_imu, 100)
+        diags = collect_diagnostics(node)
+        end = time.time() + 60
+        while not diags and time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        cpu0 = cpu_seconds(node_p.pid)
+        threads0 = thread_cpu(node_p.pid)
+        pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
+                                  str(args.seconds), args.stamps], stdout=subprocess.PIPE,
+                                 text=True)
+        while pub_p.poll() is None:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        end = time.time() + 3
+        while time.time() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        cpu = cpu_seconds(node_p.pid) - cpu0
+        threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu(node_p.pid).items()}
+        sent = pub_p.stdout.read().strip()
+        vals = next((v for name, v in diags.items() if 'orientation filter' in name), {})
+        status = next((v.get('_message', '') for name, v in diags.items()
+                       if 'orientation filter' in name), '')
+    finally:
+        os.killpg(node_p.pid, signal.SIGINT)
+        try:
+            node_p.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(node_p.pid, signal.SIGKILL)
+            node_p.wait(5)
+        if pub_p is not None and pub_p.poll() is None:
+            pub_p.kill()
+            pub_p.wait(5)
+        node.destroy_node()
+        rclpy.shutdown()
+    n_sent = int(args.rate * args.seconds)
+    received = int(vals.get('received', 0))
+    real = n_sent - received
+    inferred = int(vals.get('missing_input_samples', 0))
+    lat_ms = np.array(lat) * 1e3
+    print(f'publisher: {sent} ({args.stamps} stamps)')
+    print(f'ukf_node: received {received} of {n_sent}, published {vals.get("published")}, '
+          f'dropped {vals.get("dropped")}; lost before the node: real {real}, inferred '
+          f'{inferred} (missing_input_samples), error {inferred - real:+d} '
+          f'({(inferred - real) / max(real, 1) * 100:+.1f} % of the real loss)')
+    print(f'ukf_node status: {status!r}; batches: mean {vals.get("batch_mean")}, max '
+          f'{vals.get("batch_max")}; merged steps {vals.get("samples.merged", 0)}')
+    print(f'listener got {len(lat)} of the {vals.get("published")} published on imu/data')
+    print(f'node receive->publish latency ms: p50 {vals.get("latency_p50_ms")}, '
+          f'p99 {vals.get("latency_p99_ms")}, max {vals.get("latency_max_ms")}')
+    if lat:
+        print(f'end-to-end (publisher stamp -> listener) ms: p50 {np.percentile(lat_ms, 50):.3f}, '
+              f'p99 {np.percentile(lat_ms, 99):.3f}')
+    print(f'node CPU: {cpu:.2f} s over the run, {cpu / max(received, 1) * 1e6:.0f} us per '
+          f'received sample; by thread: ' + ', '.join(
+              f'{k} {v / max(received, 1) * 1e6:.0f}' for k, v in sorted(
+                  threads.items(), key=lambda kv: -kv[1]) if v > 0.005))
+    if quota is not None:
+        n, s = quota.throttled()
+        print(f'cgroup: {args.cpu_quota * 100:.0f} % of a core in {args.cpu_period_ms} ms '
+              f'slices; throttled {n} times, {s:.1f} s')
+    return {'real': real, 'inferred': inferred}
+
+
 def main():
     """Run the benchmark and print its figures."""
     ap = argparse.ArgumentParser()
@@ -70,50 +267,26 @@ def main():
     ap.add_argument('--rate', type=float, default=1000.0)
     ap.add_argument('--reliable', action='store_true',
                     help='run ukf_node with input_reliability:=reliable, input_depth:=100')
+    ap.add_argument('--best-effort', action='store_true',
+                    help='run ukf_node with input_reliability:=best_effort')
+    ap.add_argument('--stamps', choices=('publish', 'grid'), default='publish',
+                    help='driver stamps at publish time (default) or on an exact grid')
+    ap.add_argument('--cpu-quota', type=float, default=None,
+                    help='run the node limited to this fraction of one core (cgroup v1, root)')
+    ap.add_argument('--cpu-period-ms', type=float, default=10.0,
+                    help='cgroup CFS period (the node runs quota x period of every period)')
+    ap.add_argument('--profile', metavar='FILE',
+                    help='run the node under cProfile, write its profile to FILE')
+    ap.add_argument('--node-log', metavar='FILE', help="write the node's output to FILE")
+    ap.add_argument('--node-param', action='append', default=[], metavar='-p NAME:=VALUE',
+                    type=lambda s: f'{s}', help='extra ukf_node parameter, as NAME:=VALUE')
     args = ap.parse_args()
-    import rclpy
-    from sensor_msgs.msg import Imu
-    extra = (['--ros-args', '-p', 'input_reliability:=reliable', '-p', 'input_depth:=100']
-             if args.reliable else [])
-    node_p = subprocess.Popen([os.path.join(BIN, 'ukf_node'), *extra], start_new_session=True,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
-    rclpy.init()
-    node = rclpy.create_node('rate_listener')
-    lat = []
-
-    def on_imu(m):
-        lat.append(time.time() - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
-    node.create_subscription(Imu, 'imu/data', on_imu, 100)
-    diags = collect_diagnostics(node)
-    end = time.time() + 20
-    while not diags and time.time() < end:
-        rclpy.spin_once(node, timeout_sec=0.1)
-    pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
-                              str(args.seconds)], stdout=subprocess.PIPE, text=True)
-    while pub_p.poll() is None:
-        rclpy.spin_once(node, timeout_sec=0.05)
-    end = time.time() + 3
-    while time.time() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
-    sent = pub_p.stdout.read().strip()
-    vals = next((v for name, v in diags.items() if 'orientation filter' in name), {})
-    os.killpg(node_p.pid, signal.SIGINT)
-    node_p.wait(10)
-    n_sent = int(args.rate * args.seconds)
-    lat_ms = np.array(lat) * 1e3
-    print(f'publisher: {sent}')
-    print(f'ukf_node: received {vals.get("received")} of {n_sent}, published '
-          f'{vals.get("published")} (the first second of samples initialises, unpublished), '
-          f'dropped {vals.get("dropped")}, missing upstream '
-          f'{vals.get("missing_input_samples")} (inferred from stamp gaps)')
-    print(f'listener got {len(lat)} of the {vals.get("published")} published on imu/data')
-    print(f'node receive->publish latency ms: p50 {vals.get("latency_p50_ms")}, '
-          f'p99 {vals.get("latency_p99_ms")}, max {vals.get("latency_max_ms")}')
-    if lat:
-        print(f'end-to-end (publisher stamp -> listener) ms: p50 {np.percentile(lat_ms, 50):.3f}, '
-              f'p99 {np.percentile(lat_ms, 99):.3f}')
-    node.destroy_node()
-    rclpy.shutdown()
+    args.node_param = [x for p in args.node_param for x in ('-p', p)]
+    if args.cpu_quota is None:
+        run(args, None)
+    else:
+        with CpuQuota(args.cpu_quota, args.cpu_period_ms) as quota:
+            run(args, quota)
     return 0
 
 

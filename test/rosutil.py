@@ -19,8 +19,8 @@ RUNNING = []
 class NodeProcess(Proc):
     """:class:`orientrack_ros.demo.Proc`, registered so a failed test cannot leak it."""
 
-    def __init__(self, name, args=(), log_dir=None):
-        super().__init__(name, args, log_dir)
+    def __init__(self, name, args=(), log_dir=None, env=None):
+        super().__init__(name, args, log_dir, env)
         RUNNING.append(self)
 
     def stop(self, sig=signal.SIGINT, timeout=10.0):

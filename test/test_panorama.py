@@ -164,7 +164,7 @@ def count_gaps(stamps, **kw):
     g = GapCounter(**kw)
     for dt in np.diff(stamps):
         g.add(dt)
-    for _ in range(g.hold + 1):            # the stream goes on regularly afterwards
+    for _ in range(g.delay + 1):           # the stream goes on regularly afterwards
         g.add(g.period)
     return g.missing
 
@@ -183,6 +183,15 @@ def test_gap_counter_counts_lost_samples_not_late_ones():
         late[k:k + 6] += np.arange(6) * 1e-6
     late = np.maximum.accumulate(late) + np.arange(t.size) * 1e-9
     assert count_gaps(late) <= 10
+    # ... and losses among late samples are still counted (2 % of the real loss)
+    assert abs(count_gaps(np.delete(late, lost)) - 300) <= 6
+    # heavy loss from a reader that falls behind: runs of 5-80 samples missing
+    keep = np.ones(t.size, bool)
+    for s0 in rng.choice(np.arange(100, 19000), 60, replace=False):
+        keep[s0:s0 + rng.integers(5, 80)] = False
+    real = int((~keep).sum())
+    assert abs(count_gaps(t[keep]) - real) <= 0.02 * real
+    assert abs(count_gaps(late[keep]) - real) <= 0.02 * real
     # losing most frames (a slow best-effort reader): a low quantile finds the period
     frames = np.arange(3000) / 30.0
     keep = np.sort(rng.choice(frames.size, 900, replace=False))

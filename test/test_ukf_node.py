@@ -189,3 +189,83 @@ def test_quaternion_helper_consistency():
     # the node publishes x, y, z, w: the same order as the core
     q = quat.from_euler([0.1, 0.2, 0.3])
     assert q.shape == (4,) and abs(q[3]) > 0.9
+
+
+def test_cold_numba_cache_publishes_from_the_first_inputs(tmp_path):
+    """A fresh install (empty numba cache): outputs from the first samples, not after compiling.
+
+    The node filters with the numpy reference while the kernel compiles in a
+    subprocess, then hands its state over to the compiled kernel.
+    """
+    import os
+    cache = tmp_path / 'numba_cache'
+    cache.mkdir()
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable',
+                                    '-p', 'input_depth:=1000'], log_dir=str(tmp_path), env=env)
+    peer = Spinner()
+    try:
+        q_out = peer.collect(QuaternionStamped, 'orientation', DEEP)
+        diags = peer.collect(DiagnosticArray, '/diagnostics')
+        pub = peer.node.create_publisher(Imu, 'imu/data_raw', 1000)
+        assert peer.wait_for_subscriber(pub, 60), node.output()
+        d = imu_samples(SynthConfig(duration=16.0, imu_rate=200.0, seed=3))
+        t = d['t'] + 500.0
+        n_init = int(np.sum(t - t[0] < 1.0)) + 1
+        first = np.nonzero(t - t[0] < 3.0)[0][-1] + 1     # the first 3 s of input
+        for k in range(first):
+            pub.publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+            time.sleep(0.005)
+        # every sample after the init window is published, whatever the kernel's state
+        assert peer.wait_for(lambda: len(q_out) >= first - n_init, 30), (
+            len(q_out), first - n_init, node.output())
+        early = diagnostics_values(diags, 'orientation filter').get('kernel', '')
+        # the compiled kernel takes over (compiled in the background into the cache)
+        assert node.wait_for_output('filter kernel ready', 300), node.output()
+        assert any(cache.rglob('*.nbi')), 'nothing was written to NUMBA_CACHE_DIR'
+        assert peer.wait_for(
+            lambda: diagnostics_values(diags, 'orientation filter').get('kernel') ==
+            'compiled', 10), diagnostics_values(diags, 'orientation filter')
+        for k in range(first, len(t)):
+            pub.publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+            time.sleep(0.002)
+        assert peer.wait_for(lambda: len(q_out) >= len(t) - n_init, 30), (
+            len(q_out), len(t) - n_init)
+        stamps = np.array([stamp_of(m) for m in q_out])
+        idx = np.searchsorted(t, stamps - 1e-7)
+        q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                      for m in q_out])
+        # same accuracy before and after the hand-over
+        n_first = first - n_init
+        for part in (slice(0, n_first), slice(n_first, None)):
+            err = orientation_errors(q[part], d['q'][idx[part]])
+            assert err.total < 2.0, (part, err, early)
+    finally:
+        peer.close()
+        code = node.stop()
+    assert code == 0, node.output()
+
+
+def test_serialized_fast_path_matches_rclpy_messages():
+    """ukf_node reads and writes CDR bytes itself: the same fields as rclpy's messages."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from orientrack_ros.nodes import conversions as conv
+    for frame in ('', 'imu', 'imu_link', 'a_longer_frame_name_7'):
+        m = imu_msg(1234.5678, [0.1, -0.2, 0.3], [1.0, 2.0, 9.5], frame_id=frame)
+        m.angular_velocity_covariance[0] = 0.25
+        m.linear_acceleration_covariance[8] = 0.5
+        sec, nsec, fr, v, start, raw = conv.imu_from_cdr(serialize_message(m))
+        assert (sec, nsec, fr) == (m.header.stamp.sec, m.header.stamp.nanosec, frame)
+        assert v[conv.IMU_GYRO:conv.IMU_GYRO + 3].tolist() == [0.1, -0.2, 0.3]
+        assert v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3].tolist() == [1.0, 2.0, 9.5]
+        assert v[conv.IMU_GYRO_COV] == 0.25 and v[conv.IMU_ACCEL_COV + 8] == 0.5
+        q = quat.from_euler([0.1, 0.2, 0.3])
+        cov = np.arange(9.0)
+        out = deserialize_message(conv.imu_cdr_with(raw, start, q, cov, (1.0, 2.0, 3.0)), Imu)
+        ref = conv.make_imu(m, q, cov.reshape(3, 3), np.array([1.0, 2.0, 3.0]))
+        assert serialize_message(out) == serialize_message(ref)
+        qs = conv.QuaternionStampedCdr(frame or 'odom')
+        got = deserialize_message(qs.make(sec, nsec, q), QuaternionStamped)
+        want = conv.make_quaternion_stamped(m.header.stamp, frame or 'odom', q)
+        assert serialize_message(got) == serialize_message(want)

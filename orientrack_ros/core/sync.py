@@ -82,46 +82,123 @@ class OrientationBuffer:
 class GapCounter:
     """Samples lost before a node, inferred from the stamp steps of a constant-rate source.
 
-    A step of about k periods means k - 1 samples missing, unless the source was only
-    late: a driver that stamps at publish time and falls behind sends the late sample
-    and then catches up with steps much shorter than a period. So gaps are held for
-    ``hold`` samples, each catch-up step (shorter than half a period) cancels one, and
-    what is left is then counted as missing.
+    With ``p`` the source period and ``i`` the count of samples received, the stamp
+    ``t_i`` minus ``i * p`` stays on a floor (the source's schedule) while nothing is
+    lost: a late sample (a driver that stamps at publish time and fell behind) only lifts
+    it until the next ones catch up, however slowly. Each lost sample raises the floor by
+    one period. So each block of ``5 * hold`` samples keeps its least late sample (the
+    floor), and the samples lost between two floor samples a, b are
+    ``round((t_b - t_a) / p) - (i_b - i_a)``: only these two stamps and the count between
+    them matter, never the jitter of the others, and an error of ``p`` only matters over
+    the two blocks. A rise counts once it holds over two blocks (a block whose samples
+    were all late does not count). Exact for stamps on a grid. Losses are confirmed
+    ``delay`` samples late.
 
-    The period is the ``quantile`` of the last ``window`` steps (catch-up steps left
-    out): the median suits a source that loses little; a low quantile one that loses
-    most of its samples, where most steps span several periods.
+    The period starts as the step length that the last ``window`` steps are most often
+    whole multiples of (robust to catch-up steps and to losing most samples; see
+    :meth:`_estimate_period`), then comes from the floor samples themselves (stamp span
+    over periods, to 1e-5 and better). ``quantile`` is kept for compatibility.
     """
 
-    def __init__(self, quantile=0.5, hold=20, window=200):
+    def __init__(self, quantile=0.1, hold=20, window=200):
         self.quantile = float(quantile)
         self.hold = int(hold)
+        self.block = 5 * self.hold
+        self.delay = 3 * self.block   #: samples after a loss until it is confirmed
         self._steps = collections.deque(maxlen=int(window))
+        self._fits = collections.deque(maxlen=16)   # periods measured between floor samples
         self._n = 0
         self.period = None     #: s, current estimate of the source period
         self.missing = 0       #: samples judged lost so far
-        self._pending = 0
-        self._age = 0
+        self._t = 0.0          # stamp (relative) of the last sample
+        self._i = 0            # samples received since the period is known
+        self._ref = None       # (t, i) of the floor sample already accounted for
+        self._prev = None      # floor (s, t, i) of the previous block
+        self._cur = None       # floor of the current block
+        self._in_block = 0
+
+    def _lost_since_ref(self, floor):
+        _, t, i = floor
+        return int(round((t - self._ref[0]) / self.period)) - (i - self._ref[1])
+
+    @property
+    def pending(self):
+        """Samples lost by the current estimate but not yet confirmed in ``missing``."""
+        floors = [f for f in (self._prev, self._cur) if f is not None]
+        if self._ref is None or self.period is None or not floors:
+            return 0
+        return max(0, self._lost_since_ref(min(floors)))
 
     def add(self, dt):
         """Account for one stamp step dt > 0 (s); return the samples newly judged lost."""
         confirmed = 0
-        if self.period is not None:
-            if dt > 1.9 * self.period:
-                if not self._pending:
-                    self._age = 0
-                self._pending += int(round(dt / self.period)) - 1
-            elif dt < 0.5 * self.period and self._pending:
-                self._pending -= 1          # a late sample catching up, not a loss
-            if self._pending:
-                self._age += 1
-                if self._age > self.hold:
-                    confirmed, self._pending = self._pending, 0
-                    self.missing += confirmed
-        if self.period is None or dt >= 0.5 * self.period:   # catch-ups say nothing of it
-            self._steps.append(float(dt))
+        p = self.period
+        self._t += dt
+        self._i += 1
+        if self._ref is None:
+            self._ref = (0.0, 0)   # the first sample: where counting starts
+        if self._n >= 32:          # the period has been estimated from 32 steps
+            s = self._t - self._i * p
+            if self._cur is None or s < self._cur[0]:
+                self._cur = (s, self._t, self._i)
+            self._in_block += 1
+            if self._in_block >= self.block:
+                if self._prev is not None:
+                    floor = min(self._prev, self._cur)
+                    lost = self._lost_since_ref(floor)
+                    if floor[2] > self._ref[1] and lost >= 0:
+                        confirmed = lost
+                        self.missing += lost
+                        n = floor[2] - self._ref[1] + lost
+                        if n >= self.block:
+                            self._fits.append((floor[1] - self._ref[0]) / n)
+                        self._ref = floor[1:]
+                    elif lost < 0:              # the reference was a late sample
+                        self._ref = floor[1:]
+                self._prev, self._cur, self._in_block = self._cur, None, 0
+        self._steps.append(float(dt))
         self._n += 1
-        if (self.period is None and self._n >= 5) or self._n % 32 == 0:
-            self.period = float(np.quantile(np.fromiter(self._steps, float),
-                                            self.quantile))
+        if ((p is None and self._n >= 5) or self._n % 256 == 0
+                or (self._n < 1024 and self._n % 32 == 0)):
+            self._estimate_period()
         return confirmed
+
+    def _estimate_period(self):
+        steps = np.fromiter(self._steps, float)
+        steps = steps[steps > 0]
+        if steps.size == 0:
+            return
+        # candidates: step quantiles, each refined to the median of the steps within
+        # 0.5-1.5 of it; score: the share of the steps longer than half a candidate that
+        # are within 0.2 of a whole number of candidates (catch-up steps say nothing; a
+        # multiple of the period misses the one-period steps, a fraction of it matches
+        # by chance): the period is the largest candidate that scores nearly as well as
+        # the best.
+        best = []
+        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.6, 12))):
+            near = steps[(steps >= 0.5 * c) & (steps <= 1.5 * c)]
+            c = float(np.median(near)) if near.size else float(c)
+            r = steps[steps >= 0.5 * c] / c
+            if r.size < 0.2 * steps.size:
+                continue
+            k = np.round(r)
+            best.append((float(np.mean(np.abs(r - k) < 0.2)), c))
+        if not best:
+            return
+        top = max(sc for sc, _ in best)
+        p = max(c for sc, c in best if sc >= 0.8 * top)
+        if p <= 0:
+            return
+        cur = self.period
+        if cur is not None:
+            ratio = cur / p
+            if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.1:
+                self._fits.clear()   # cur was a multiple of the period: start again
+                self.period = p
+                return
+        if len(self._fits) >= 3:     # the floor samples' period: exact, unbiased by
+            fit = float(np.median(np.fromiter(self._fits, float)))   # catch-up steps
+            if cur is None or abs(fit / cur - 1) < 0.1:
+                self.period = fit
+                return
+        self.period = p

@@ -222,20 +222,25 @@ class OrientationUKF:
 
     def __init__(self, params=None, implementation='numba'):
         self.params = params if params is not None else UKFParams()
-        if implementation not in ('numba', 'numpy'):
-            raise OrientrackError(
-                f"implementation must be 'numba' or 'numpy', got {implementation!r}")
-        if implementation == 'numpy':
-            from .ukf_reference import ukf_step_reference
-            self._step = ukf_step_reference
-        else:
-            self._step = K.ukf_step
+        self.use(implementation)
         self._prm = self.params.as_vector()
         self.q = None
         self.b = np.zeros(3)
         self.P = None
         self.aux = np.zeros(K.N_AUX)
         self.last_flags = 0
+
+    def use(self, implementation):
+        """Switch between ``'numba'`` and ``'numpy'``; the state is kept (same numbers)."""
+        if implementation not in ('numba', 'numpy'):
+            raise OrientrackError(
+                f"implementation must be 'numba' or 'numpy', got {implementation!r}")
+        if implementation == 'numpy':
+            from .ukf_reference import run_batch_reference, ukf_step_reference
+            self._step, self._batch = ukf_step_reference, run_batch_reference
+        else:
+            self._step, self._batch = K.ukf_step, K.run_batch
+        self.implementation = implementation
 
     @property
     def initialised(self):
@@ -280,6 +285,28 @@ class OrientationUKF:
                                          self._prm, self.aux, self.params.estimate_bias))
         return self.last_flags
 
+    def run(self, dts, gyro, accel):
+        """Advance over a batch in one call.
+
+        :param dts: (N,) s since the previous sample; steps <= 0 are skipped.
+        :param gyro: (N, 3) rad/s.  :param accel: (N, 3) m/s^2.
+
+        :returns: orientations (N, 4), body-axes orientation covariances (N, 3, 3) and
+            flag bits (N,) after each sample.
+        """
+        if self.q is None:
+            raise OrientrackError('filter is not initialised')
+        n = dts.shape[0]
+        out_q = np.empty((n, 4))
+        out_p = np.empty((n, 3, 3))
+        flags = np.zeros(n, dtype=np.int64)
+        self._batch(np.ascontiguousarray(dts, dtype=float), np.ascontiguousarray(gyro, float),
+                    np.ascontiguousarray(accel, float), self.q, self.b, self.P, self._prm,
+                    self.aux, bool(self.params.estimate_bias), out_q, out_p, flags)
+        if n:
+            self.last_flags = int(flags[-1])
+        return out_q, out_p, flags
+
     def warm_up(self):
         """Compile the kernel now, so the first real sample is not delayed.
 
@@ -291,12 +318,22 @@ class OrientationUKF:
         self.aux = np.zeros(K.N_AUX)
         for _ in range(3):
             self.step(0.01, np.zeros(3), np.array([0.0, 0.0, self.params.gravity]))
+        self.run(np.full(3, 0.01), np.zeros((3, 3)), np.tile([0.0, 0.0, self.params.gravity],
+                                                             (3, 1)))
         self.q, self.b, self.P, self.aux, self.last_flags = saved
 
     def covariance_world(self):
         """Orientation covariance (3, 3) about the world axes: R P R^T."""
         R = quat.to_matrix(self.q)
         return R @ self.P[:3, :3] @ R.T
+
+
+def warm_up_kernels():
+    """Compile (or load from numba's cache) every kernel ukf_node calls, with its types.
+
+    The target of :class:`.jit_handover.KernelHandover` for the UKF.
+    """
+    OrientationUKF(UKFParams()).warm_up()
 
 
 def estimate_orientation(t, gyro, accel, return_covariance=False, implementation='numba',

@@ -1,20 +1,26 @@
 """Vectorised numpy implementation of the UKF step.
 
 The reference the compiled kernel is tested against. Same arguments and in-place
-semantics as :func:`._kernel.ukf_step`.
+semantics as :func:`._kernel.ukf_step`. It never calls a numba-compiled function (the
+detectors run as their plain-Python versions), so it works at once with a cold numba
+cache: :mod:`.jit_handover` runs it while the kernel compiles.
 """
 
 import numpy as np
 
 from . import _kernel as K
 from . import quaternion as quat
+from .jit_handover import pure_python
+
+_detect = pure_python(K.detect)
+_lowpass_accel = pure_python(K.lowpass_accel)
 
 
 def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     """One UKF step in plain numpy; see :func:`orientrack_ros.core._kernel.ukf_step`."""
     n = P.shape[0]
     dt = min(dt, prm[K.P_MAX_DT])
-    flags = K.detect(aux, gyro, accel, b, dt, prm)
+    flags = _detect(aux, gyro, accel, b, dt, prm)
     frozen = bool(flags & K.F_FROZEN)
     w = np.zeros(3) if frozen else np.asarray(gyro, dtype=float)
     qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
@@ -47,7 +53,7 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     g = prm[K.P_GRAVITY]
     an = np.linalg.norm(accel)
     zm = np.empty(3)
-    K.lowpass_accel(aux, gyro, accel, b, dt, prm, frozen, zm)
+    _lowpass_accel(aux, gyro, accel, b, dt, prm, frozen, zm)
     zn = np.linalg.norm(zm)
     dev = abs(zn - g) / g     # of the low-passed accel, the measurement used
     dx = np.zeros(n)
@@ -80,3 +86,16 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     b[:] = bnew
     P[:] = 0.5 * (Pp + Pp.T)
     return flags
+
+
+def run_batch_reference(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, out_q, out_p,
+                        out_flags):
+    """:func:`._kernel.run_batch` with :func:`ukf_step_reference` (same arguments)."""
+    for k in range(dts.shape[0]):
+        if dts[k] > 0.0:
+            out_flags[k] = ukf_step_reference(q, b, P, gyro[k], accel[k], dts[k], prm, aux,
+                                              estimate_bias)
+        else:
+            out_flags[k] = 0
+        out_q[k] = q
+        out_p[k] = P[:3, :3]

@@ -60,6 +60,26 @@ class LatencyStats:
         return [float(np.percentile(self._buf[:n], p)) * 1e3 for p in ps]
 
 
+class RateWindow:
+    """Input rate over the last ``span`` seconds from counts added per batch."""
+
+    def __init__(self, span=2.0):
+        self.span = float(span)
+        self._events = collections.deque()
+
+    def add(self, n):
+        """Record n samples received now."""
+        self._events.append((time.perf_counter(), n))
+
+    def rate(self):
+        """Return the samples per second over the window."""
+        now = time.perf_counter()
+        ev = self._events
+        while ev and now - ev[0][0] > self.span:
+            ev.popleft()
+        return sum(n for _, n in ev) / self.span
+
+
 def make_executor(context=None):
     """Make the executor nodes spin in.
 
@@ -156,16 +176,17 @@ class AdaptiveSubscription:
 
     MODES = ('auto', 'reliable', 'best_effort')
 
-    def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25):
+    def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25,
+                 raw=False):
         from . import qos
         if mode not in self.MODES:
             raise SystemExit(f'reliability must be one of {self.MODES}, got {mode!r}')
         self._node, self._type, self._topic, self._cb = node, msg_type, topic, callback
-        self._depth, self.mode = depth, mode
+        self._depth, self.mode, self._raw = depth, mode, raw
         self._qos = qos
         self.current = 'best_effort' if mode == 'auto' else mode
         self.sub = node.create_subscription(msg_type, topic, callback,
-                                            qos.sensor_input(self.current, depth))
+                                            qos.sensor_input(self.current, depth), raw=raw)
         self.topic_name = self.sub.topic_name
         if mode == 'auto':
             self._timer = steady_timer(node, period, self._check)
@@ -186,7 +207,8 @@ class AdaptiveSubscription:
             self._node.destroy_subscription(self.sub)
             self.current = want
             self.sub = self._node.create_subscription(
-                self._type, self._topic, self._cb, self._qos.sensor_input(want, self._depth))
+                self._type, self._topic, self._cb, self._qos.sensor_input(want, self._depth),
+                raw=self._raw)
             self._node.get_logger().info(
                 f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
                 f'subscription now {self.describe()}')

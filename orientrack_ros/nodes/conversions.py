@@ -1,6 +1,7 @@
 """The one place where ROS message fields are read and written."""
 
 import math
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -57,6 +58,76 @@ def make_imu(msg_in, q, cov_world, gyro_corrected):
     out.linear_acceleration = msg_in.linear_acceleration
     out.linear_acceleration_covariance = msg_in.linear_acceleration_covariance
     return out
+
+
+# Serialized (CDR, little endian) sensor_msgs/Imu and geometry_msgs/QuaternionStamped:
+# ukf_node takes and publishes the bytes, which saves building Python messages at kHz.
+# After the 4-byte encapsulation header: stamp (int32 sec, uint32 nanosec), frame_id
+# (uint32 length with the NUL, bytes), padding to 8, then the float64 fields.
+_HEAD = struct.Struct('<iII')
+#: float64 offsets of the Imu fields after the header
+IMU_ORIENTATION, IMU_ORIENTATION_COV, IMU_GYRO, IMU_GYRO_COV, IMU_ACCEL, IMU_ACCEL_COV = (
+    0, 4, 13, 16, 25, 28)
+IMU_DOUBLES = 37
+
+
+def _doubles_start(frame_len):
+    return 4 + ((12 + frame_len + 7) & ~7)
+
+
+def imu_from_cdr(buf):
+    """Parse a serialized sensor_msgs/Imu.
+
+    Returns ``(sec, nanosec, frame_id, values, start, buf)``: ``values`` the (37,)
+    float64 fields (offsets ``IMU_*``), ``start`` their byte offset in ``buf`` (for
+    :func:`imu_cdr_with`); ``buf`` is the input, or its little-endian re-serialisation
+    (big-endian data goes through rclpy).
+
+    :raises ValueError: the bytes are too short for their own header.
+    """
+    if len(buf) < 16 or buf[1] != 1:   # not little-endian CDR: let rclpy read it
+        from rclpy.serialization import deserialize_message, serialize_message
+        from sensor_msgs.msg import Imu
+        buf = serialize_message(deserialize_message(buf, Imu))
+    sec, nsec, n = _HEAD.unpack_from(buf, 4)
+    start = _doubles_start(n)
+    if n < 1 or len(buf) < start + IMU_DOUBLES * 8:
+        raise ValueError(f'serialized Imu of {len(buf)} bytes with a {n}-byte frame_id')
+    frame = bytes(buf[16:15 + n]).decode('utf-8', 'replace')
+    return sec, nsec, frame, np.frombuffer(buf, '<f8', IMU_DOUBLES, start), start, buf
+
+
+def imu_cdr_with(buf, start, q, cov_world_flat, gyro_corrected):
+    """Serialize the output Imu, as :func:`make_imu` builds it.
+
+    That is ``buf`` (the input) with our orientation, its covariance (9,) about the
+    world axes and the bias-corrected rate; header, accel and covariances kept.
+    """
+    out = bytearray(buf)
+    v = np.frombuffer(out, '<f8', IMU_GYRO + 3, start)
+    v[IMU_ORIENTATION:IMU_ORIENTATION + 4] = q
+    v[IMU_ORIENTATION_COV:IMU_ORIENTATION_COV + 9] = cov_world_flat
+    v[IMU_GYRO:IMU_GYRO + 3] = gyro_corrected
+    return bytes(out)
+
+
+class QuaternionStampedCdr:
+    """Serialized geometry_msgs/QuaternionStamped for one frame_id, stamp and q patched in."""
+
+    def __init__(self, frame_id):
+        from rclpy.serialization import serialize_message
+        m = QuaternionStamped()
+        m.header.frame_id = frame_id
+        self.frame_id = frame_id
+        self._tmpl = bytearray(serialize_message(m))
+        self._start = _doubles_start(len(frame_id.encode('utf-8')) + 1)
+
+    def make(self, sec, nanosec, q):
+        """Bytes of the message with this stamp and (4,) quaternion x, y, z, w."""
+        out = bytearray(self._tmpl)
+        struct.pack_into('<iI', out, 4, sec, nanosec)
+        struct.pack_into('<4d', out, self._start, q[0], q[1], q[2], q[3])
+        return bytes(out)
 
 
 def make_quaternion_stamped(header_stamp, frame_id, q):

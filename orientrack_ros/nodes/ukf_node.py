@@ -1,9 +1,12 @@
 """ukf_node: raw IMU (``imu/data_raw``) in, orientation (``imu/data``, ``orientation``) out."""
 
+import collections
+import math
 import time
 from dataclasses import fields
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node
@@ -13,12 +16,13 @@ from std_srvs.srv import Trigger
 from ..core import _kernel as K
 from ..core import quaternion as quat
 from ..core.errors import OrientrackError
+from ..core.jit_handover import KernelHandover, cache_dir_note
 from ..core.sync import GapCounter
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
-from .common import (AdaptiveSubscription, DropCounter, LatencyStats, on_time_jump_back,
-                     run_node, steady_timer)
+from .common import (AdaptiveSubscription, DropCounter, LatencyStats, RateWindow,
+                     on_time_jump_back, run_node, steady_timer)
 from .params import declare, log_effective, result
 
 #: UKF parameters: description, range
@@ -95,22 +99,40 @@ class UkfNode(Node):
                         1, 10000, read_only=True)
         diag_period = declare(self, 'diagnostics_period', 1.0,
                               'period of /diagnostics, s', 0.05, 3600.0, read_only=True)
+        self.publish_every = declare(self, 'publish_every', 1,
+                                     'publish imu/data and orientation for every n-th sample '
+                                     '(every sample is filtered)', 1, 100000)
+        self.max_outputs = declare(self, 'max_outputs_per_batch', 0,
+                                   'when more samples than this are waiting at once (the '
+                                   'node fell behind), publish this many of them, evenly '
+                                   'spaced, the newest included; all are filtered (0: publish '
+                                   'all)', 0, 100000)
+        self._depth = depth
         self._params = self._read_ukf_params()
-        self.filter = OrientationUKF(self._params)
-        t0 = time.perf_counter()
-        self.filter.warm_up()
-        self.get_logger().info(f'filter kernel ready in {time.perf_counter() - t0:.2f} s')
+        # start on the numpy reference (same numbers, no compilation); the compiled kernel
+        # is compiled in a subprocess (or loaded from numba's cache) and takes over
+        self.filter = OrientationUKF(self._params, 'numpy')
+        self.handover = KernelHandover('orientrack_ros.core.ukf:warm_up_kernels', 'UKF kernel',
+                                       (K.ukf_step, K.run_batch))
+        self.handover.start()
         self.drops = DropCounter(self.get_logger())
         self.latency = LatencyStats()
+        self.rate = RateWindow()
         self.received = 0
         self.published = 0
         self.resets = 0
         self.flag_counts = {'accel_gated': 0, 'rest': 0, 'frozen_gyro': 0, 'cov_repaired': 0}
-        self._buffer = []
+        self.load = {'merged': 0, 'outputs_thinned': 0, 'batches': 0, 'batch_samples': 0,
+                     'batch_max': 0, 'batch_max_window': 0}
+        self._overload_seen = 0   # batches that merged, thinned or found the queue full
+        self._overload_at_diag = 0
+        self._buffer = []         # (stamps, gyro, accel) arrays gathered for initialisation
         self._last_stamp = None
         self._last_frame = None
-        self._rate_window = []
-        self.gaps = GapCounter(quantile=0.5, hold=20)   # losses upstream of the node
+        self._step_cost = 0.0     # s per filter step (for merging)
+        self._costs = collections.deque(maxlen=16)
+        self._out_count = 0       # filtered samples, for publish_every
+        self.gaps = GapCounter(quantile=0.1, hold=20)   # losses upstream of the node
         self.add_on_set_parameters_callback(self._validate_params)
         self.add_post_set_parameters_callback(self._apply_params)
         self.pub_imu = self.create_publisher(Imu, 'imu/data', qos.OUTPUT)
@@ -118,18 +140,45 @@ class UkfNode(Node):
         self.pub_rpy = (self.create_publisher(Vector3Stamped, 'rpy', qos.OUTPUT)
                         if self.publish_rpy else None)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
+        # serialized messages in and out: no Python message objects per sample
         self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
-                                        reliability)
+                                        reliability, raw=True)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._clock_jump = None   # set by the clock jump callback, handled before the next sample
         self._jump_handle = on_time_jump_back(self, self.jump_back, self._on_clock_jump)
         self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
+        self._handover_timer = steady_timer(self, 0.05, self._check_handover)
+        self._out_q = conv.QuaternionStampedCdr(self.world_frame)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
-            'min_accel', 'max_gyro', 'input_reliability', 'input_depth', 'diagnostics_period'])
+            'min_accel', 'max_gyro', 'input_reliability', 'input_depth', 'diagnostics_period',
+            'publish_every', 'max_outputs_per_batch'])
         self.get_logger().info(
             f'subscribed {self.sub.topic_name} ({self.sub.describe()}); publishing '
-            f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)})')
+            f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)}); '
+            f'filtering with the numpy reference while the compiled kernel is prepared in '
+            f'the background ({cache_dir_note()})')
+
+    def _check_handover(self):
+        """Switch to the compiled kernel once it is loaded (state kept, same numbers)."""
+        if self._handover_done:
+            return
+        state = self.handover.poll()
+        if state in ('compiling', 'loading'):
+            return
+        self._handover_done = True
+        self._handover_timer.cancel()
+        if state == 'ready':
+            self.filter.use('numba')
+            self._costs.clear()
+            self._step_cost = 0.0
+            self.get_logger().info(
+                f'filter kernel ready in {self.handover.ready_after:.2f} s: '
+                f'{self.handover.describe()}')
+        else:
+            self.get_logger().warning(
+                f'{self.handover.error}; staying on the numpy reference (same results, '
+                f'about 1 ms per step: samples are merged into longer steps past ~500 Hz)')
 
     # parameters -----------------------------------------------------------------
     def _read_ukf_params(self, overrides=None):
@@ -154,6 +203,7 @@ class UkfNode(Node):
         for p in params:
             if p.name == 'world_frame':
                 self.world_frame = p.value
+                self._out_q = conv.QuaternionStampedCdr(p.value)
             elif p.name == 'max_gap':
                 self.max_gap = p.value
             elif p.name == 'time_jump_threshold':
@@ -164,10 +214,14 @@ class UkfNode(Node):
                 self.min_accel = p.value
             elif p.name == 'max_gyro':
                 self.max_gyro = p.value
+            elif p.name == 'publish_every':
+                self.publish_every = p.value
+            elif p.name == 'max_outputs_per_batch':
+                self.max_outputs = p.value
         if names & set(UKF_PARAMS):
             self._params = self._read_ukf_params()
             old = self.filter
-            self.filter = OrientationUKF(self._params)
+            self.filter = OrientationUKF(self._params, old.implementation)
             if names & REINIT_PARAMS or not old.initialised:
                 self._reset('parameters changed')
             else:  # keep the state, new tunables
@@ -180,6 +234,7 @@ class UkfNode(Node):
         self.filter.reset()
         self._buffer = []
         self._last_stamp = None
+        self._run_last_stamp = None
         self.resets += 1
         self.get_logger().warning(f'filter reset: {why}')
 
@@ -193,133 +248,291 @@ class UkfNode(Node):
         self._clock_jump = seconds
 
     def _on_imu(self, msg):
+        """Take this (serialized) message and every one queued behind it; filter the batch."""
         t_in = time.perf_counter()
-        self.received += 1
-        self._rate_window.append(t_in)
+        # wall time over which this batch arrived (since the previous wake-up)
+        self._arrival = t_in - self._t_wake if self._t_wake else 0.0
+        self._t_wake = t_in
+        batch = [msg]
+        sub = self.sub.sub
+        with sub.handle:
+            take = sub.handle.take_message
+            limit = 4 * self._depth
+            while len(batch) < limit:
+                got = take(Imu, True)
+                if got is None:
+                    break
+                batch.append(got[0])
+        n = len(batch)
+        self.received += n
+        self.rate.add(n)
+        ld = self.load
+        ld['batches'] += 1
+        ld['batch_samples'] += n
+        ld['batch_max'] = max(ld['batch_max'], n)
+        ld['batch_max_window'] = max(ld['batch_max_window'], n)
+        if n >= self._depth:   # the reader queue was full: the node fell behind
+            self._overload_seen += 1
         try:
-            self._handle(msg)
+            self._handle_batch(batch, t_in)
         except OrientrackError as e:  # defensive: a bad sample must never end spin
             self.drops.drop('filter_error', str(e))
-        self.latency.add(time.perf_counter() - t_in)
 
-    def _handle(self, msg):
+    def _handle_batch(self, batch, t_in):
+        """Check each sample in order; filter the accepted ones in runs between resets."""
         if self._clock_jump is not None:
             jump, self._clock_jump = self._clock_jump, None
             if self.filter.initialised or self._buffer:
                 self._reset(f'ROS time jumped back by {jump:.3f} s (/clock: bag loop?)')
-        absent = conv.imu_fields_marked_absent(msg)
-        if absent:
-            self.drops.drop('field_not_provided', f'{absent} has covariance[0] = -1')
-            return
-        gyro, accel = conv.imu_arrays(msg)
-        if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
-            self.drops.drop('non_finite', f'gyro={gyro.tolist()}, accel={accel.tolist()}')
-            return
-        an = float(np.linalg.norm(accel))
-        if an < self.min_accel:
-            self.drops.drop('zero_accel', f'|a|={an:.3g} m/s^2')
-            return
-        if an > self.max_accel or float(np.linalg.norm(gyro)) > self.max_gyro:
-            self.drops.drop('absurd_value', f'|a|={an:.3g}, |w|={np.linalg.norm(gyro):.3g}')
-            return
-        stamp = conv.stamp_to_sec(msg.header.stamp)
-        if stamp == 0.0:
-            self.drops.drop('zero_stamp', 'header.stamp is 0: the driver sets no time')
-            return
-        if self._last_frame is not None and msg.header.frame_id != self._last_frame:
-            self.get_logger().warning(
-                f'frame_id changed from {self._last_frame!r} to {msg.header.frame_id!r}',
-                throttle_duration_sec=5.0)
-        self._last_frame = msg.header.frame_id
-        if self._last_stamp is not None:
-            dt = stamp - self._last_stamp
-            if dt == 0.0:
-                self.drops.drop('duplicate_stamp', f'stamp {stamp:.9f} repeated')
-                return
-            if dt < 0.0:
-                if -dt > self.jump_back:
+        seg_t, seg_g, seg_a, seg_m = [], [], [], []
+        isfinite, sqrt = math.isfinite, math.sqrt
+        for raw in batch:
+            try:
+                sec, nsec, frame, v, start, raw = conv.imu_from_cdr(raw)
+            except Exception as e:  # noqa: BLE001 - any undecodable payload is a drop
+                self.drops.drop('undecodable', f'{type(e).__name__}: {e}')
+                continue
+            gx, gy, gz = v[conv.IMU_GYRO:conv.IMU_GYRO + 3].tolist()
+            ax, ay, az = v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3].tolist()
+            if v[conv.IMU_GYRO_COV] == -1.0 or v[conv.IMU_ACCEL_COV] == -1.0:
+                absent = [name for name, i in (('angular_velocity', conv.IMU_GYRO_COV),
+                                               ('linear_acceleration', conv.IMU_ACCEL_COV))
+                          if v[i] == -1.0]
+                self.drops.drop('field_not_provided', f'{absent} has covariance[0] = -1')
+                continue
+            if not (isfinite(gx) and isfinite(gy) and isfinite(gz) and isfinite(ax)
+                    and isfinite(ay) and isfinite(az)):
+                self.drops.drop('non_finite', f'gyro={[gx, gy, gz]}, accel={[ax, ay, az]}')
+                continue
+            an = sqrt(ax * ax + ay * ay + az * az)
+            if an < self.min_accel:
+                self.drops.drop('zero_accel', f'|a|={an:.3g} m/s^2')
+                continue
+            wn = sqrt(gx * gx + gy * gy + gz * gz)
+            if an > self.max_accel or wn > self.max_gyro:
+                self.drops.drop('absurd_value', f'|a|={an:.3g}, |w|={wn:.3g}')
+                continue
+            stamp = sec + nsec * 1e-9
+            if stamp == 0.0:
+                self.drops.drop('zero_stamp', 'header.stamp is 0: the driver sets no time')
+                continue
+            if frame != self._last_frame:
+                if self._last_frame is not None:
+                    self.get_logger().warning(
+                        f'frame_id changed from {self._last_frame!r} to {frame!r}',
+                        throttle_duration_sec=5.0)
+                self._last_frame = frame
+            if self._last_stamp is not None:
+                dt = stamp - self._last_stamp
+                if dt == 0.0:
+                    self.drops.drop('duplicate_stamp', f'stamp {stamp:.9f} repeated')
+                    continue
+                if dt < 0.0:
+                    if -dt <= self.jump_back:
+                        self.drops.drop('stamp_backwards',
+                                        f'stamp went back by {-dt * 1e3:.3f} ms')
+                        continue
+                    self._filter_run(seg_t, seg_g, seg_a, seg_m, t_in)
+                    seg_t, seg_g, seg_a, seg_m = [], [], [], []
                     self._reset(f'time jumped back by {-dt:.3f} s (bag loop?)')
-                else:
-                    self.drops.drop('stamp_backwards', f'stamp went back by {-dt * 1e3:.3f} ms')
-                    return
-            elif dt > self.max_gap:
-                self._reset(f'gap of {dt:.3f} s in the input')
-        if not self.filter.initialised:
-            self._initialise_with(stamp, gyro, accel)
-            return
-        dt = stamp - self._last_stamp
-        self._track_gaps(dt)
-        flags = self.filter.step(dt, gyro, accel)
-        self._last_stamp = stamp
-        self._count_flags(flags)
-        self._publish(msg, gyro)
+                elif dt > self.max_gap:
+                    self._filter_run(seg_t, seg_g, seg_a, seg_m, t_in)
+                    seg_t, seg_g, seg_a, seg_m = [], [], [], []
+                    self._reset(f'gap of {dt:.3f} s in the input')
+            seg_t.append(stamp)
+            seg_g.append((gx, gy, gz))
+            seg_a.append((ax, ay, az))
+            seg_m.append((raw, start, sec, nsec, gx, gy, gz))
+            self._last_stamp = stamp
+        self._filter_run(seg_t, seg_g, seg_a, seg_m, t_in)
 
-    def _track_gaps(self, dt):
+    def _filter_run(self, stamps, gyro, accel, msgs, t_in):
+        """Filter accepted samples without a reset between them; publish; count gaps."""
+        if not stamps:
+            return
+        t = np.array(stamps)
+        g = np.array(gyro)
+        a = np.array(accel)
+        prev = self._run_last_stamp
+        self._track_gaps(np.diff(t, prepend=t[0] if prev is None else prev))
+        # (per-batch input checks, e.g. units, belong here: t, g, a of accepted samples)
+        if not self.filter.initialised:
+            start = self._initialise_from(t, g, a)
+            if start is None:
+                self._run_last_stamp = t[-1]
+                return
+            t, g, a, msgs = t[start:], g[start:], a[start:], msgs[start:]
+            if t.shape[0] == 0:
+                return
+        dts = np.diff(t, prepend=self._run_last_stamp)
+        self._run_last_stamp = t[-1]
+        dts, g, a, last = self._merge_if_behind(dts, g, a)
+        q, p_body, flags = self._run_filter(dts, g, a)
+        self._count_flags(flags)
+        self._publish(q, p_body, last, msgs, t_in)
+
+    def _run_filter(self, dts, g, a):
+        """Run the filter over the batch.
+
+        The numpy reference runs in chunks, so that the compiled kernel takes over as
+        soon as it is loaded (the state is handed over between chunks).
+        """
+        self._check_handover()
+        t0 = time.perf_counter()
+        if self.filter.implementation == 'numba':
+            out = self.filter.run(dts, g, a)
+        else:
+            parts = []
+            for i in range(0, dts.shape[0], 32):
+                parts.append(self.filter.run(dts[i:i + 32], g[i:i + 32], a[i:i + 32]))
+                self._check_handover()
+            out = tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
+        if dts.shape[0] >= 4:   # the least of recent runs: preemption only adds time
+            self._costs.append((time.perf_counter() - t0) / dts.shape[0])
+            self._step_cost = min(self._costs)
+        return out
+
+    _handover_done = False
+    _run_last_stamp = None   # stamp of the last sample filtered or buffered since a reset
+    _t_wake = None           # perf_counter of the previous wake-up
+    _arrival = 0.0
+
+    def _merge_if_behind(self, dts, g, a):
+        """Past the filter's capacity (the numpy reference at kHz rates), merge samples.
+
+        Only when the reader queue is half full (more would be lost before the node) and
+        stepping every sample would take longer than half the wall time the batch took to
+        arrive: then k consecutive samples become one step over their summed dt
+        (<= max_dt) with the mean rate and mean accel. Returns (dts, gyro, accel, index
+        of the last sample of each step or None).
+        """
+        n = dts.shape[0]
+        budget = 0.5 * self._arrival
+        if n < max(2, self._depth // 2) or self._step_cost * n <= budget:
+            return dts, g, a, None
+        k = int(math.ceil(self._step_cost * n / max(budget, 1e-6)))
+        k = max(1, min(k, n, int(self._params.max_dt / max(float(dts.mean()), 1e-9))))
+        if k == 1:
+            return dts, g, a, None
+        starts = np.arange(0, n, k)
+        dt_m = np.add.reduceat(dts, starts)
+        g_m = np.add.reduceat(g * dts[:, None], starts) / dt_m[:, None]
+        cnt = np.diff(np.append(starts, n))
+        a_m = np.add.reduceat(a, starts) / cnt[:, None]
+        self.load['merged'] += n - starts.shape[0]
+        self._overload_seen += 1
+        return dt_m, g_m, a_m, np.append(starts[1:], n) - 1
+
+    def _initialise_from(self, t, g, a):
+        """Gather samples until init_duration is covered, then initialise.
+
+        Returns where the published part of (t, g, a) starts, or None while gathering.
+        """
+        self._buffer.append((t, g, a))
+        t_all = np.concatenate([b[0] for b in self._buffer])
+        end = np.nonzero(t_all - t_all[0] >= self._params.init_duration)[0]
+        if end.shape[0] == 0:
+            return None
+        j = int(end[0])
+        g_all = np.concatenate([b[1] for b in self._buffer])[:j + 1]
+        a_all = np.concatenate([b[2] for b in self._buffer])[:j + 1]
+        used = t_all[:j + 1]
+        self._buffer = []
+        init = initial_state(used, g_all, a_all, self._params)
+        self.filter.initialise(init)
+        if j > 0:
+            _, _, flags = self._run_filter(np.diff(used), g_all[1:], a_all[1:])
+            self._count_flags(flags)
+        self._run_last_stamp = used[-1]
+        self.get_logger().info(
+            f'initialised from {j + 1} samples ({"at rest" if init.at_rest else "moving"}):'
+            f' bias {np.round(init.bias, 5).tolist()} rad/s, roll/pitch/yaw '
+            f'{np.round(np.degrees(quat.to_euler(self.filter.q)), 2).tolist()} deg')
+        # samples of this run after the one that completed the window
+        return j + 1 - (t_all.shape[0] - t.shape[0])
+
+    def _track_gaps(self, dts):
         """Infer samples lost before the node (DDS, driver) from stamp gaps."""
-        lost = self.gaps.add(dt)
+        add = self.gaps.add
+        lost = 0
+        for dt in dts.tolist():
+            if dt > 0.0:
+                lost += add(dt)
         if lost:
             self.get_logger().warning(
-                f'{lost} input sample(s) missing (stamp gap at period '
+                f'{lost} input sample(s) missing (stamp gaps at period '
                 f'{self.gaps.period * 1e3:.2f} ms, not caught up); {self.gaps.missing} so far',
                 throttle_duration_sec=5.0)
 
-    def _initialise_with(self, stamp, gyro, accel):
-        self._buffer.append((stamp, gyro, accel))
-        self._last_stamp = stamp
-        if stamp - self._buffer[0][0] < self._params.init_duration:
-            return
-        t = np.array([b[0] for b in self._buffer])
-        g = np.array([b[1] for b in self._buffer])
-        a = np.array([b[2] for b in self._buffer])
-        init = initial_state(t, g, a, self._params)
-        self.filter.initialise(init)
-        for k in range(1, t.shape[0]):
-            self._count_flags(self.filter.step(t[k] - t[k - 1], g[k], a[k]))
-        self._buffer = []
-        self.get_logger().info(
-            f'initialised from {t.shape[0]} samples ({"at rest" if init.at_rest else "moving"}):'
-            f' bias {np.round(init.bias, 5).tolist()} rad/s, roll/pitch/yaw '
-            f'{np.round(np.degrees(quat.to_euler(self.filter.q)), 2).tolist()} deg')
-
     def _count_flags(self, flags):
-        if flags & K.F_ACCEL_GATED:
-            self.flag_counts['accel_gated'] += 1
-        if flags & K.F_REST:
-            self.flag_counts['rest'] += 1
-        if flags & K.F_FROZEN:
-            if self.flag_counts['frozen_gyro'] == 0 or not (self._prev_flags & K.F_FROZEN):
+        if flags.shape[0] == 0:
+            return
+        fc = self.flag_counts
+        fc['accel_gated'] += int(np.count_nonzero(flags & K.F_ACCEL_GATED))
+        fc['rest'] += int(np.count_nonzero(flags & K.F_REST))
+        frozen = (flags & K.F_FROZEN) != 0
+        if frozen.any():
+            starts = frozen & ~np.concatenate([[bool(self._prev_flags & K.F_FROZEN)],
+                                               frozen[:-1]])
+            if starts.any() or fc['frozen_gyro'] == 0:
                 self.get_logger().warning(
                     'gyro output frozen while the accelerometer shows motion: not integrating '
                     'it, tilt follows the accelerometer', throttle_duration_sec=5.0)
-            self.flag_counts['frozen_gyro'] += 1
-        if flags & K.F_COV_REPAIRED:
-            self.flag_counts['cov_repaired'] += 1
+            fc['frozen_gyro'] += int(np.count_nonzero(frozen))
+        repaired = int(np.count_nonzero(flags & K.F_COV_REPAIRED))
+        if repaired:
+            fc['cov_repaired'] += repaired
             self.get_logger().warning('covariance lost positive definiteness: repaired',
                                       throttle_duration_sec=5.0)
-        self._prev_flags = flags
+        self._prev_flags = int(flags[-1])
 
     _prev_flags = 0
 
-    def _publish(self, msg, gyro):
-        f = self.filter
-        q = f.q
-        cov = f.covariance_world()
-        self.pub_imu.publish(conv.make_imu(msg, q, cov, gyro - f.b))
-        self.pub_q.publish(conv.make_quaternion_stamped(msg.header.stamp, self.world_frame, q))
-        if self.pub_rpy is not None:
-            self.pub_rpy.publish(conv.make_rpy(msg.header.stamp, self.world_frame,
-                                               quat.to_euler(q)))
-        self.published += 1
+    def _publish(self, q, p_body, last, msgs, t_in):
+        """Publish the outputs of a run: every publish_every-th step, thinned past capacity.
+
+        ``last`` maps steps to their last input sample (merged steps) or is None.
+        """
+        n = q.shape[0]
+        every = self.publish_every
+        first = (every - 1 - self._out_count) % every
+        self._out_count += n
+        idx = np.arange(first, n, every)
+        if 0 < self.max_outputs < idx.shape[0]:
+            keep = np.unique(np.round(np.linspace(0, idx.shape[0] - 1,
+                                                  self.max_outputs)).astype(int))
+            self.load['outputs_thinned'] += idx.shape[0] - keep.shape[0]
+            self._overload_seen += 1
+            idx = idx[keep]
+        if idx.shape[0] == 0:
+            return
+        qs = q[idx]
+        R = quat.to_matrix(qs)
+        cov = (R @ p_body[idx] @ np.swapaxes(R, -1, -2)).reshape(-1, 9)
+        b = self.filter.b.tolist()
+        make_q = self._out_q.make
+        for j, k in enumerate(idx.tolist()):
+            raw, start, sec, nsec, gx, gy, gz = msgs[k if last is None else int(last[k])]
+            self.pub_imu.publish(conv.imu_cdr_with(raw, start, qs[j], cov[j],
+                                                   (gx - b[0], gy - b[1], gz - b[2])))
+            self.pub_q.publish(make_q(sec, nsec, qs[j]))
+            if self.pub_rpy is not None:
+                self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
+                                                   self.world_frame, quat.to_euler(qs[j])))
+            self.latency.add(time.perf_counter() - t_in)
+        self.published += idx.shape[0]
 
     def on_shutdown(self):
-        """Nothing to save: the filter state is not persisted."""
+        """Stop a kernel compilation still running; the filter state is not persisted."""
+        self.handover.stop()
 
     # diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
-        now = time.perf_counter()
-        self._rate_window = [t for t in self._rate_window if now - t <= 2.0]
-        rate = len(self._rate_window) / 2.0
+        rate = self.rate.rate()
         p50, p99, pmax = self.latency.percentiles()
+        ld = self.load
+        overloaded = self._overload_seen > self._overload_at_diag
+        self._overload_at_diag = self._overload_seen
         if not self.filter.initialised:
             state = 'initialising' if self._buffer else 'waiting for imu/data_raw'
         else:
@@ -328,6 +541,13 @@ class UkfNode(Node):
         message = state
         if self.received == 0 or rate == 0.0:
             level, message = DiagnosticStatus.WARN, f'{state}: no input in the last 2 s'
+        elif overloaded:
+            level, message = DiagnosticStatus.WARN, (
+                f'{state}: input faster than the node can process (up to '
+                f'{ld["batch_max_window"]} samples waiting at once; every received sample is '
+                f'filtered, {ld["merged"]} merged into longer steps, {ld["outputs_thinned"]} '
+                f'outputs not published; losses before the node are counted in '
+                f'missing_input_samples)')
         elif self.drops.total():
             level, message = DiagnosticStatus.WARN, f'{state}, {self.drops.total()} inputs dropped'
         values = {
@@ -338,10 +558,16 @@ class UkfNode(Node):
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
             'resets': self.resets,
-            'missing_input_samples': self.gaps.missing,
+            'missing_input_samples': self.gaps.missing + self.gaps.pending,
             'latency_p50_ms': f'{p50:.3f}',
             'latency_p99_ms': f'{p99:.3f}',
             'latency_max_ms': f'{pmax:.3f}',
+            'kernel': self.handover.describe() if self.filter.implementation == 'numpy' else
+            'compiled',
+            'batch_mean': f'{ld["batch_samples"] / max(ld["batches"], 1):.2f}',
+            'batch_max': ld['batch_max'],
+            'samples.merged': ld['merged'],
+            'outputs_thinned': ld['outputs_thinned'],
             'gyro_bias_rad_s': np.round(self.filter.b, 6).tolist(),
             'orientation_std_deg': (np.round(np.degrees(np.sqrt(np.diag(
                 self.filter.P[:3, :3]))), 3).tolist() if self.filter.initialised else 'n/a'),
@@ -353,6 +579,7 @@ class UkfNode(Node):
                                              self.get_fully_qualified_name(), level,
                                              message, values)]
         self.pub_diag.publish(arr)
+        ld['batch_max_window'] = 0
 
 
 def main(args=None):
