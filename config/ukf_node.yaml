@@ -52,12 +52,16 @@ ukf_node:
     max_gyro: 70.0
     # cap of the quaternion-mean iterations [1, 100]
     max_iterations: 20
+    # when more samples than this are waiting at once (the node fell behind), publish this many of them, evenly spaced, the newest included; all are filtered (0: publish all) [0, 100000]
+    max_outputs_per_batch: 0
     # quaternion-mean convergence threshold, rad [1e-15, 0.01]
     mean_tolerance: 1.0e-09
     # |a| below this (m/s^2) is a zero vector: dropped [0.0, 100.0]
     min_accel: 0.1
     # initial bias std when the start is not at rest, rad/s [1e-06, 10.0]
     moving_bias_std: 0.01
+    # publish imu/data and orientation for every n-th sample (every sample is filtered) [1, 100000]
+    publish_every: 1
     # also publish roll, pitch, yaw on "rpy" (read-only)
     publish_rpy: false
     # rest detection: accel deviation threshold, m/s^2 [0.0001, 50.0]

@@ -166,6 +166,7 @@ def count_gaps(stamps, **kw):
         g.add(dt)
     for _ in range(g.delay + 1):           # the stream goes on regularly afterwards
         g.add(g.period)
+    assert g.pending == 0 and g.missing == g.confirmed
     return g.missing
 
 

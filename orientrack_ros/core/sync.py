@@ -92,7 +92,8 @@ class GapCounter:
     them matter, never the jitter of the others, and an error of ``p`` only matters over
     the two blocks. A rise counts once it holds over two blocks (a block whose samples
     were all late does not count). Exact for stamps on a grid. Losses are confirmed
-    ``delay`` samples late.
+    ``delay`` samples late; :attr:`missing` includes the provisional estimate
+    :attr:`pending` of the newest ones (it can shrink if they turn out late, not lost).
 
     The period starts as the step length that the last ``window`` steps are most often
     whole multiples of (robust to catch-up steps and to losing most samples; see
@@ -109,12 +110,13 @@ class GapCounter:
         self._fits = collections.deque(maxlen=16)   # periods measured between floor samples
         self._n = 0
         self.period = None     #: s, current estimate of the source period
-        self.missing = 0       #: samples judged lost so far
+        self.confirmed = 0     #: samples judged lost, confirmed
         self._t = 0.0          # stamp (relative) of the last sample
         self._i = 0            # samples received since the period is known
         self._ref = None       # (t, i) of the floor sample already accounted for
         self._prev = None      # floor (s, t, i) of the previous block
         self._cur = None       # floor of the current block
+        self._recent = collections.deque(maxlen=self.hold)   # the last steps
         self._in_block = 0
 
     def _lost_since_ref(self, floor):
@@ -122,12 +124,23 @@ class GapCounter:
         return int(round((t - self._ref[0]) / self.period)) - (i - self._ref[1])
 
     @property
+    def missing(self):
+        """Samples judged lost so far: confirmed, plus the provisional ``pending``."""
+        return self.confirmed + self.pending
+
+    @property
     def pending(self):
-        """Samples lost by the current estimate but not yet confirmed in ``missing``."""
+        """Samples lost by the current estimate but not yet confirmed."""
         floors = [f for f in (self._prev, self._cur) if f is not None]
-        if self._ref is None or self.period is None or not floors:
+        if self._ref is None or self.period is None:
             return 0
-        return max(0, self._lost_since_ref(min(floors)))
+        p = self.period
+        if (len(self._recent) == self.hold
+                and abs(sum(self._recent) - self.hold * p) < 0.5 * p):
+            # the last hold steps were on the schedule: the newest sample is on the floor
+            floors.append((0.0, self._t, self._i))
+            return max(0, self._lost_since_ref(floors[-1]))
+        return max(0, self._lost_since_ref(min(floors))) if floors else 0
 
     def add(self, dt):
         """Account for one stamp step dt > 0 (s); return the samples newly judged lost."""
@@ -135,6 +148,7 @@ class GapCounter:
         p = self.period
         self._t += dt
         self._i += 1
+        self._recent.append(dt)
         if self._ref is None:
             self._ref = (0.0, 0)   # the first sample: where counting starts
         if self._n >= 32:          # the period has been estimated from 32 steps
@@ -148,7 +162,7 @@ class GapCounter:
                     lost = self._lost_since_ref(floor)
                     if floor[2] > self._ref[1] and lost >= 0:
                         confirmed = lost
-                        self.missing += lost
+                        self.confirmed += lost
                         n = floor[2] - self._ref[1] + lost
                         if n >= self.block:
                             self._fits.append((floor[1] - self._ref[0]) / n)

@@ -526,6 +526,11 @@ class UkfNode(Node):
         """Stop a kernel compilation still running; the filter state is not persisted."""
         self.handover.stop()
 
+    def destroy_node(self):
+        """Destroy the node; a kernel compilation still running is stopped with it."""
+        self.handover.stop()
+        return super().destroy_node()
+
     # diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
         rate = self.rate.rate()
@@ -558,7 +563,7 @@ class UkfNode(Node):
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
             'resets': self.resets,
-            'missing_input_samples': self.gaps.missing + self.gaps.pending,
+            'missing_input_samples': self.gaps.missing,
             'latency_p50_ms': f'{p50:.3f}',
             'latency_p99_ms': f'{p99:.3f}',
             'latency_max_ms': f'{pmax:.3f}',
