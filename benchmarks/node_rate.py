@@ -38,7 +38,10 @@ import sys, time, numpy as np, rclpy
 from sensor_msgs.msg import Imu
 from orientrack_ros.io.synth import SynthConfig, imu_samples
 rate, seconds, stamps = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
-d = imu_samples(SynthConfig(duration=min(seconds + 2, 3600), imu_rate=rate, seed=0))
+# (synth goes up to 2 kHz: faster rates reuse its samples, the stamps keep the rate)
+d = imu_samples(SynthConfig(duration=min(seconds + 2, 3600), imu_rate=min(rate, 2000.0),
+                            seed=0))
+nd = d['gyro'].shape[0]
 rclpy.init()
 node = rclpy.create_node('rate_publisher')
 pub = node.create_publisher(Imu, 'imu/data_raw', 10)
@@ -64,7 +67,7 @@ for k in range(n):
     ts = time.time() if stamps == 'publish' else t0w + k / rate
     ns = int(round(ts * 1e9))
     msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
-    g, a = d['gyro'][k], d['accel'][k]
+    g, a = d['gyro'][k % nd], d['accel'][k % nd]
     msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = g.tolist()
     msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = a.tolist()
     pub.publish(msg)
@@ -196,8 +199,12 @@ def run(args, quota):
     try:
         lat = []
 
+        stamps = []
+
         def on_imu(m):
-            lat.append(time.time() - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9))
+            st = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+            lat.append(time.time() - st)
+            stamps.append(st)
         node.create_subscription(Imu, 'imu/data', on_imu, 100)
         diags = collect_diagnostics(node)
         end = time.time() + 60
@@ -208,8 +215,14 @@ def run(args, quota):
         pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
                                   str(args.seconds), args.stamps], stdout=subprocess.PIPE,
                                  text=True)
+        overload = 0    # /diagnostics reports saying WARN "input faster than ..."
+        seen = None
         while pub_p.poll() is None:
             rclpy.spin_once(node, timeout_sec=0.05)
+            st = next((v for name, v in diags.items() if 'orientation filter' in name), None)
+            if st is not None and st is not seen:
+                seen = st
+                overload += 'input faster than the node can process' in st.get('_message', '')
         end = time.time() + 3
         while time.time() < end:
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -231,6 +244,8 @@ def run(args, quota):
             pub_p.wait(5)
         node.destroy_node()
         rclpy.shutdown()
+    if args.save_stamps:
+        np.save(args.save_stamps, np.array(stamps))
     n_sent = int(args.rate * args.seconds)
     received = int(vals.get('received', 0))
     real = n_sent - received
@@ -238,10 +253,11 @@ def run(args, quota):
     lat_ms = np.array(lat) * 1e3
     print(f'publisher: {sent} ({args.stamps} stamps)')
     print(f'ukf_node: received {received} of {n_sent}, published {vals.get("published")}, '
-          f'dropped {vals.get("dropped")}; lost before the node: real {real}, inferred '
-          f'{inferred} (missing_input_samples), error {inferred - real:+d} '
+          f'dropped {vals.get("dropped")}, resets {vals.get("resets")}; lost before the node: '
+          f'real {real}, inferred {inferred} (missing_input_samples), error {inferred - real:+d} '
           f'({(inferred - real) / max(real, 1) * 100:+.1f} % of the real loss)')
-    print(f'ukf_node status: {status!r}; batches: mean {vals.get("batch_mean")}, max '
+    print(f'ukf_node: {overload} /diagnostics reports WARN "input faster than the node can '
+          f'process"; last status {status!r}; batches: mean {vals.get("batch_mean")}, max '
           f'{vals.get("batch_max")}; merged steps {vals.get("samples.merged", 0)}')
     print(f'listener got {len(lat)} of the {vals.get("published")} published on imu/data')
     print(f'node receive->publish latency ms: p50 {vals.get("latency_p50_ms")}, '
@@ -277,6 +293,8 @@ def main():
                     help='cgroup CFS period (the node runs quota x period of every period)')
     ap.add_argument('--profile', metavar='FILE',
                     help='run the node under cProfile, write its profile to FILE')
+    ap.add_argument('--save-stamps', metavar='FILE.npy',
+                    help='save the stamps of the imu/data outputs received (numpy)')
     ap.add_argument('--node-log', metavar='FILE', help="write the node's output to FILE")
     ap.add_argument('--node-param', action='append', default=[], metavar='-p NAME:=VALUE',
                     type=lambda s: f'{s}', help='extra ukf_node parameter, as NAME:=VALUE')

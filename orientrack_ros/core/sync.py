@@ -95,10 +95,12 @@ class GapCounter:
     ``delay`` samples late; :attr:`missing` includes the provisional estimate
     :attr:`pending` of the newest ones (it can shrink if they turn out late, not lost).
 
-    The period starts as the step length that the last ``window`` steps are most often
-    whole multiples of (robust to catch-up steps and to losing most samples; see
-    :meth:`_estimate_period`), then comes from the floor samples themselves (stamp span
-    over periods, to 1e-5 and better). ``quantile`` is kept for compatibility.
+    Counting starts once three period estimates in a row agree within 1 % (the losses
+    since the first sample included). The period starts as the step length that the
+    last ``window`` steps are most often whole multiples of (robust to catch-up steps
+    and to losing most samples; see :meth:`_estimate_period`), then comes from the floor
+    samples themselves (stamp span over periods, to 1e-5 and better). ``quantile`` is
+    kept for compatibility.
     """
 
     def __init__(self, quantile=0.1, hold=20, window=200):
@@ -117,6 +119,8 @@ class GapCounter:
         self._prev = None      # floor (s, t, i) of the previous block
         self._cur = None       # floor of the current block
         self._recent = collections.deque(maxlen=self.hold)   # the last steps
+        self._estimates = collections.deque(maxlen=3)
+        self._stable = False   # three period estimates in a row within 1 %: count
         self._in_block = 0
 
     def _lost_since_ref(self, floor):
@@ -151,7 +155,7 @@ class GapCounter:
         self._recent.append(dt)
         if self._ref is None:
             self._ref = (0.0, 0)   # the first sample: where counting starts
-        if self._n >= 32:          # the period has been estimated from 32 steps
+        if self._stable:           # the period estimate has settled
             s = self._t - self._i * p
             if self._cur is None or s < self._cur[0]:
                 self._cur = (s, self._t, self._i)
@@ -175,6 +179,10 @@ class GapCounter:
         if ((p is None and self._n >= 5) or self._n % 256 == 0
                 or (self._n < 1024 and self._n % 32 == 0)):
             self._estimate_period()
+            self._estimates.append(self.period)
+            if (not self._stable and self._n >= 32 and len(self._estimates) == 3
+                    and max(self._estimates) < 1.01 * min(self._estimates)):
+                self._stable = True
         return confirmed
 
     def _estimate_period(self):
@@ -188,17 +196,24 @@ class GapCounter:
         # multiple of the period misses the one-period steps, a fraction of it matches
         # by chance): the period is the largest candidate that scores nearly as well as
         # the best.
+        # (the period is at most the mean step, and at least a quarter of it unless
+        # three samples in four are lost: catch-up steps are far shorter)
+        mean = float(steps.mean())
         best = []
         for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.6, 12))):
+            if not 0.25 * mean <= c <= 1.05 * mean:
+                continue
             near = steps[(steps >= 0.5 * c) & (steps <= 1.5 * c)]
             c = float(np.median(near)) if near.size else float(c)
+            if not 0.25 * mean <= c <= 1.05 * mean:
+                continue
             r = steps[steps >= 0.5 * c] / c
             if r.size < 0.2 * steps.size:
                 continue
             k = np.round(r)
             best.append((float(np.mean(np.abs(r - k) < 0.2)), c))
-        if not best:
-            return
+        if not best:   # nothing periodic: the mean step (undercounts, never explodes)
+            best = [(1.0, mean)]
         top = max(sc for sc, _ in best)
         p = max(c for sc, c in best if sc >= 0.8 * top)
         if p <= 0:

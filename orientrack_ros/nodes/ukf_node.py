@@ -400,7 +400,8 @@ class UkfNode(Node):
     def _merge_if_behind(self, dts, g, a):
         """Past the filter's capacity (the numpy reference at kHz rates), merge samples.
 
-        Only when the reader queue is half full (more would be lost before the node) and
+        Only with the numpy reference (the compiled kernel is never the bottleneck),
+        when the reader queue is half full (more would be lost before the node) and
         stepping every sample would take longer than half the wall time the batch took to
         arrive: then k consecutive samples become one step over their summed dt
         (<= max_dt) with the mean rate and mean accel. Returns (dts, gyro, accel, index
@@ -408,7 +409,8 @@ class UkfNode(Node):
         """
         n = dts.shape[0]
         budget = 0.5 * self._arrival
-        if n < max(2, self._depth // 2) or self._step_cost * n <= budget:
+        if (self.filter.implementation != 'numpy' or n < max(2, self._depth // 2)
+                or self._step_cost * n <= budget):
             return dts, g, a, None
         k = int(math.ceil(self._step_cost * n / max(budget, 1e-6)))
         k = max(1, min(k, n, int(self._params.max_dt / max(float(dts.mean()), 1e-9))))
