@@ -1,6 +1,5 @@
 """ukf_node: raw IMU (``imu/data_raw``) in, orientation (``imu/data``, ``orientation``) out."""
 
-import collections
 import math
 import time
 from dataclasses import fields
@@ -129,8 +128,6 @@ class UkfNode(Node):
         self._buffer = []         # (stamps, gyro, accel) arrays gathered for initialisation
         self._last_stamp = None
         self._last_frame = None
-        self._step_cost = 0.0     # s per filter step (for merging)
-        self._costs = collections.deque(maxlen=16)
         self._out_count = 0       # filtered samples, for publish_every
         self.gaps = GapCounter(quantile=0.1, hold=20)   # losses upstream of the node
         self.add_on_set_parameters_callback(self._validate_params)
@@ -170,8 +167,6 @@ class UkfNode(Node):
         self._handover_timer.cancel()
         if state == 'ready':
             self.filter.use('numba')
-            self._costs.clear()
-            self._step_cost = 0.0
             self.get_logger().info(
                 f'filter kernel ready in {self.handover.ready_after:.2f} s: '
                 f'{self.handover.describe()}')
@@ -250,9 +245,6 @@ class UkfNode(Node):
     def _on_imu(self, msg):
         """Take this (serialized) message and every one queued behind it; filter the batch."""
         t_in = time.perf_counter()
-        # wall time over which this batch arrived (since the previous wake-up)
-        self._arrival = t_in - self._t_wake if self._t_wake else 0.0
-        self._t_wake = t_in
         batch = [msg]
         sub = self.sub.sub
         with sub.handle:
@@ -378,7 +370,6 @@ class UkfNode(Node):
         soon as it is loaded (the state is handed over between chunks).
         """
         self._check_handover()
-        t0 = time.perf_counter()
         if self.filter.implementation == 'numba':
             out = self.filter.run(dts, g, a)
         else:
@@ -387,33 +378,26 @@ class UkfNode(Node):
                 parts.append(self.filter.run(dts[i:i + 32], g[i:i + 32], a[i:i + 32]))
                 self._check_handover()
             out = tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
-        if dts.shape[0] >= 4:   # the least of recent runs: preemption only adds time
-            self._costs.append((time.perf_counter() - t0) / dts.shape[0])
-            self._step_cost = min(self._costs)
         return out
 
+    NUMPY_STEP = 0.005   # s: shortest step while on the numpy reference
     _handover_done = False
     _run_last_stamp = None   # stamp of the last sample filtered or buffered since a reset
-    _t_wake = None           # perf_counter of the previous wake-up
-    _arrival = 0.0
 
     def _merge_if_behind(self, dts, g, a):
-        """Past the filter's capacity (the numpy reference at kHz rates), merge samples.
+        """On the numpy reference (start-up, ~1-1.5 ms per step), merge fast input.
 
-        Only with the numpy reference (the compiled kernel is never the bottleneck),
-        when the reader queue is half full (more would be lost before the node) and
-        stepping every sample would take longer than half the wall time the batch took to
-        arrive: then k consecutive samples become one step over their summed dt
-        (<= max_dt) with the mean rate and mean accel. Returns (dts, gyro, accel, index
-        of the last sample of each step or None).
+        Consecutive samples are merged into steps of about ``NUMPY_STEP`` (5 ms: the
+        reference then needs at most ~30 % of a core whatever the input rate; at
+        <= 200 Hz every sample is stepped) with the mean rate and mean accel over their
+        summed dt. The compiled kernel steps every sample. Returns (dts, gyro, accel,
+        index of the last sample of each step or None).
         """
         n = dts.shape[0]
-        budget = 0.5 * self._arrival
-        if (self.filter.implementation != 'numpy' or n < max(2, self._depth // 2)
-                or self._step_cost * n <= budget):
+        if self.filter.implementation != 'numpy' or n < 2:
             return dts, g, a, None
-        k = int(math.ceil(self._step_cost * n / max(budget, 1e-6)))
-        k = max(1, min(k, n, int(self._params.max_dt / max(float(dts.mean()), 1e-9))))
+        k = int(round(self.NUMPY_STEP / max(float(dts.mean()), 1e-9)))
+        k = max(1, min(k, n))
         if k == 1:
             return dts, g, a, None
         starts = np.arange(0, n, k)
@@ -422,7 +406,6 @@ class UkfNode(Node):
         cnt = np.diff(np.append(starts, n))
         a_m = np.add.reduceat(a, starts) / cnt[:, None]
         self.load['merged'] += n - starts.shape[0]
-        self._overload_seen += 1
         return dt_m, g_m, a_m, np.append(starts[1:], n) - 1
 
     def _initialise_from(self, t, g, a):
@@ -443,7 +426,8 @@ class UkfNode(Node):
         init = initial_state(used, g_all, a_all, self._params)
         self.filter.initialise(init)
         if j > 0:
-            _, _, flags = self._run_filter(np.diff(used), g_all[1:], a_all[1:])
+            dts, g_r, a_r, _ = self._merge_if_behind(np.diff(used), g_all[1:], a_all[1:])
+            _, _, flags = self._run_filter(dts, g_r, a_r)
             self._count_flags(flags)
         self._run_last_stamp = used[-1]
         self.get_logger().info(
