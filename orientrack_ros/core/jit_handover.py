@@ -85,8 +85,8 @@ class KernelHandover:
         (so the cache holds exactly those). It runs in the subprocess, then here.
     :param name: for messages.
     :param dispatchers: the jitted functions ``target`` compiles: when numba's cache
-        already holds each of them (a valid index), the subprocess is skipped and the
-        cache is loaded here at once.
+        already holds each of them (a valid index), the subprocess is skipped and
+        :meth:`start` loads the cache itself (``ready`` when it returns).
     :param env: environment of the subprocess (default: this process's).
     """
 
@@ -110,8 +110,10 @@ class KernelHandover:
             return
         self._t0 = time.perf_counter()
         if self._dispatchers and all(is_cached(d) for d in self._dispatchers):
+            # a warm cache: load it now (a fraction of a second), the owner starts compiled
             self.compile_seconds = 0.0
-            self._start_loading()
+            self.state = 'loading'
+            self._load()
             return
         self._proc = subprocess.Popen(
             [sys.executable, '-c', _warm_up_code(self.target)], env=self._env,

@@ -114,6 +114,8 @@ class UkfNode(Node):
         self.handover = KernelHandover('orientrack_ros.core.ukf:warm_up_kernels', 'UKF kernel',
                                        (K.ukf_step, K.run_batch))
         self.handover.start()
+        if self.handover.state == 'ready':   # warm cache: compiled from the first sample
+            self.filter.use('numba')
         self.drops = DropCounter(self.get_logger())
         self.latency = LatencyStats()
         self.rate = RateWindow()
@@ -153,8 +155,10 @@ class UkfNode(Node):
         self.get_logger().info(
             f'subscribed {self.sub.topic_name} ({self.sub.describe()}); publishing '
             f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)}); '
-            f'filtering with the numpy reference while the compiled kernel is prepared in '
-            f'the background ({cache_dir_note()})')
+            + ('compiled filter kernel loaded from the numba cache'
+               if self.filter.implementation == 'numba' else
+               f'filtering with the numpy reference while the compiled kernel is prepared '
+               f'in the background ({cache_dir_note()})'))
 
     def _check_handover(self):
         """Switch to the compiled kernel once it is loaded (state kept, same numbers)."""
