@@ -22,11 +22,14 @@ point that is best on all data (optimistic, not evidence).
 
 Errors: RMS total / inclination / heading in degrees, as defined in
 ``orientrack_ros.core.metrics``. Run: ``.venv/bin/python benchmarks/accuracy.py``
-(``--quick``: defaults and peers only, no grid). The smoother runs with the same
+(``--quick``: defaults and peers only, no grid; ``--grid JSON``: cross-validate another
+grid, e.g. ``--grid '{"bias_noise": [1.5e-5, 5e-5]}'``, whose points must include the
+defaults). The smoother runs with the same
 parameters as the causal filter.
 """
 
 import itertools
+import json
 import os
 import sys
 import time
@@ -150,6 +153,14 @@ def main():
         print('no data under ../shared/data: nothing to benchmark')
         return 0
     quick = '--quick' in sys.argv
+    if '--grid' in sys.argv:
+        GRID.clear()
+        GRID.update(json.loads(sys.argv[sys.argv.index('--grid') + 1]))
+    default = {k: getattr(UKFParams(), k) for k in GRID}
+    points = [default] if quick else grid_points()
+    if default not in points:
+        print(f'--grid must include the defaults {default}', file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     recs = load_all()
     peers = {}
@@ -158,8 +169,6 @@ def main():
                         for r in recs}
     print(f'loaded {len(recs)} recordings, peers run in {time.perf_counter() - t0:.0f} s',
           file=sys.stderr)
-    default = {k: getattr(UKFParams(), k) for k in GRID}
-    points = [default] if quick else grid_points()
     causal, smooth = [], []
     for i, p in enumerate(points):
         c, s = {}, {}
