@@ -19,7 +19,9 @@ import math
 import numpy as np
 
 try:  # numba is optional: the same code runs as Python without it
-    from numba import njit, prange
+    from numba import prange
+    # before any kernel is decorated: our cache locator (whole-package stamp, shipped cache)
+    from ._jitcache import njit
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     HAVE_NUMBA = False

@@ -14,6 +14,7 @@ from std_srvs.srv import Trigger
 
 from ..core.errors import OrientrackError
 from ..core.panorama import BLENDS, PROJECTIONS, R_BODY_OPTICAL, Camera, Mosaic
+from ..core import warmup
 from ..core.sync import GapCounter, OrientationBuffer
 from . import conversions as conv
 from . import qos
@@ -41,20 +42,8 @@ def save_panorama(path, rgb, coverage):
 
 
 def warm_up(mosaic):
-    """Compile every kernel the mosaic uses (paint, register, render) on a small canvas.
-
-    Then the first frames are not stalled by numba: compiling the registration kernel
-    alone takes over a second with a cold cache. Registration is compiled whatever
-    ``refine_heading`` says, since it can be switched on at run time.
-    """
-    cam = Camera.from_hfov(64, 48, 60.0)
-    frame = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    for blend in BLENDS:
-        m = Mosaic(256, 128, mosaic.projection, blend, mosaic.extrinsic,
-                   refine_heading=True, register_age=1)
-        for yaw in (0.0, 0.002, 0.004, 0.006):
-            m.add(frame, [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], cam)
-        m.render()
+    """Compile (or load from the cache) every kernel the mosaic uses: :func:`warmup.mosaic`."""
+    warmup.mosaic(mosaic.projection, mosaic.extrinsic)
 
 
 class MosaicNode(Node):
