@@ -54,6 +54,7 @@ class build_py_with_kernels(build_py):
             return
         print(r.stdout.strip() + f' (build step {time.time() - t0:.1f} s)')
 
+
 setup(
     name=PACKAGE,
     version='0.1.0',

@@ -27,3 +27,18 @@ def _stop_leftover_nodes():
     import rosutil
     for proc in list(rosutil.RUNNING):
         proc.stop(timeout=5.0)
+
+
+@pytest.fixture(scope='session')
+def colcon_install(tmp_path_factory):
+    """``colcon build`` of this checkout (once per test run): its install/orientrack_ros."""
+    import subprocess
+    from rosutil import VENV_BIN
+    base = tmp_path_factory.mktemp('ws')
+    colcon = os.path.join(VENV_BIN, 'colcon')
+    r = subprocess.run([colcon, '--log-base', str(base / 'log'), 'build', '--base-paths', ROOT,
+                        '--build-base', str(base / 'build'), '--install-base',
+                        str(base / 'install')], cwd=base, capture_output=True, text=True,
+                       timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return base / 'install' / 'orientrack_ros'

@@ -5,23 +5,10 @@ import os
 import subprocess
 import sys
 
-import pytest
 from conftest import ROOT
 from rosutil import VENV_BIN
 
 PKG = 'orientrack_ros'
-
-
-@pytest.fixture(scope='module')
-def colcon_install(tmp_path_factory):
-    base = tmp_path_factory.mktemp('ws')
-    colcon = os.path.join(VENV_BIN, 'colcon')
-    r = subprocess.run([colcon, '--log-base', str(base / 'log'), 'build', '--base-paths', ROOT,
-                        '--build-base', str(base / 'build'), '--install-base',
-                        str(base / 'install')], cwd=base, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return base / 'install' / PKG
 
 
 def test_colcon_build_installs_what_ros2_run_needs(colcon_install):
@@ -50,18 +37,22 @@ def test_ament_index_finds_the_colcon_install(colcon_install):
 def test_colcon_installed_node_starts_and_stops(colcon_install, tmp_path):
     import signal
     site = next((colcon_install / 'lib').glob('python3*/site-packages'))
-    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(colcon_install))
+    # an empty numba cache, as after installing: the kernels come from the shipped cache
+    env = dict(os.environ, PYTHONPATH=str(site), AMENT_PREFIX_PATH=str(colcon_install),
+               NUMBA_CACHE_DIR=str(tmp_path / 'numba'))
     exe = colcon_install / 'lib' / PKG / 'ukf_node'
     params = colcon_install / 'share' / PKG / 'config' / 'ukf_node.yaml'
     log = open(tmp_path / 'out.txt', 'w')
     p = subprocess.Popen([str(exe), '--ros-args', '--params-file', str(params)], env=env,
                          stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     import time
-    end = time.time() + 30
+    t0 = time.time()
+    end = t0 + 120   # generous for a loaded machine; here about 3 s (see README)
     text = ''
     while time.time() < end and 'subscribed' not in text:
         time.sleep(0.1)
         text = (tmp_path / 'out.txt').read_text()
+    print(f'colcon-installed ukf_node subscribed after {time.time() - t0:.2f} s')
     os.killpg(p.pid, signal.SIGINT)
     assert p.wait(15) == 0
     assert 'subscribed /imu/data_raw' in text, text

@@ -51,7 +51,7 @@ class NoWritableCache(RuntimeError):
 
 
 def relative_dir(py_file):
-    """Folder of ``py_file`` relative to the package ('core'), or None if outside it."""
+    """Return the folder of ``py_file`` relative to the package ('core'), None outside."""
     try:
         rel = os.path.relpath(os.path.realpath(py_file), os.path.realpath(PKG_ROOT))
     except ValueError:   # another drive (Windows)
@@ -97,7 +97,7 @@ def user_cache_root():
 
 
 def _private_temp_root():
-    """A folder in the temp directory only this user can write, or None."""
+    """Return a folder in the temp directory only this user can write, or None."""
     try:
         root = os.path.join(tempfile.gettempdir(), f'orientrack_ros-numba-{os.getuid()}')
         os.makedirs(root, mode=0o700, exist_ok=True)
@@ -129,7 +129,7 @@ def candidate_dirs(py_file):
 
 
 def filename_base(py_func, py_file):
-    """numba's file name base of a function's cache entries (``CacheImpl.get_filename_base``)."""
+    """Return numba's file name base of a function's cache entries (as ``CacheImpl``)."""
     modname = os.path.splitext(os.path.basename(py_file))[0]
     qualname = getattr(py_func, '__qualname__', py_func.__name__)
     fullname = f'{modname}.{qualname}'.replace('<', '').replace('>', '')

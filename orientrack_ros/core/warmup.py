@@ -16,13 +16,13 @@ import numpy as np
 
 
 def ukf(params=None):
-    """The causal filter's kernels (``OrientationUKF.warm_up``)."""
+    """Compile the causal filter's kernels (``OrientationUKF.warm_up``)."""
     from .ukf import OrientationUKF
     OrientationUKF(params).warm_up()
 
 
 def offline():
-    """Batch filter and smoother kernels (``estimate_orientation``, the CLI and tools)."""
+    """Compile the batch filter and smoother kernels (``estimate_orientation``, tools)."""
     from .ukf import estimate_orientation
     n = 300
     t = np.arange(n) * 0.01
@@ -35,7 +35,7 @@ def offline():
 
 
 def mosaic(projection='equirectangular', extrinsic=None):
-    """Every kernel the mosaic uses (paint, register, render) on a small canvas.
+    """Compile every kernel the mosaic uses (paint, register, render) on a small canvas.
 
     Then the first frames are not stalled by numba: compiling the registration kernel
     alone takes over a second with a cold cache. Registration is compiled whatever
@@ -52,7 +52,7 @@ def mosaic(projection='equirectangular', extrinsic=None):
 
 
 def compile_all():
-    """Every kernel of the package; also any ``warm_up()`` a core module defines.
+    """Compile every kernel of the package; also call any core module's ``warm_up()``.
 
     :returns: list of (name, seconds).
     """
