@@ -31,10 +31,10 @@ first forward pass finds frozen samples, a second one treats the whole stretches
 (:func:`frozen_stretches`) as frozen from their first sample. Skipped samples (zero
 stamp step) keep the state of their neighbour.
 
-numba's cache keys each function on its own file: :func:`forward` and :func:`predict`
-compile the kernel's functions into their cache entries, so after editing
-``_kernel.py`` in a source checkout, delete ``core/__pycache__/_smoother*.nb*`` (an
-install writes every file anew and is not affected).
+:func:`forward` and :func:`predict` compile the kernel's functions into their cache
+entries; numba alone would key them on this file only and load them stale after an
+edit of ``_kernel.py``. :mod:`._jitcache` stamps every kernel with a hash of all of
+``core/*.py`` instead.
 """
 
 import math
