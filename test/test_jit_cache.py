@@ -228,8 +228,9 @@ def _ro_run(tmp_path, script_env, mounts):
     # cwd read-only too: tempfile falls back to the working folder
     r = subprocess.run(cmd, env=script_env, capture_output=True, text=True, cwd=mounts[0],
                        timeout=600)
-    if r.returncode != 0 and 'mount' in r.stderr and 'denied' in r.stderr:
-        pytest.skip(f'cannot bind-mount here: {r.stderr.strip()}')
+    if r.returncode != 0 and 'Traceback' not in r.stderr and (
+            'unshare' in r.stderr or 'mount' in r.stderr):
+        pytest.skip(f'cannot bind-mount here: {r.stderr.strip()}')   # no CAP_SYS_ADMIN
     assert r.returncode == 0, r.stderr[-3000:]
     import json
     return json.loads(r.stdout.strip().splitlines()[-1])

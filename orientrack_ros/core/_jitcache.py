@@ -38,6 +38,12 @@ import uuid
 import numba
 from numba.core import caching, config
 
+# numba internals this module builds on (numba 0.68); without them numba caches as usual
+_LOCATOR_BASE = getattr(caching, '_CacheLocator', None)
+_CACHE_IMPL = getattr(caching, 'CacheImpl', None) or getattr(caching, '_CacheImpl', None)
+COMPATIBLE = None not in (_LOCATOR_BASE, _CACHE_IMPL,
+                          getattr(caching, 'IndexDataCacheFile', None))
+
 #: the orientrack_ros package folder this module belongs to
 PKG_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: folder (inside the package) of the cache compiled at build time
@@ -112,20 +118,19 @@ def _private_temp_root():
 
 
 def candidate_dirs(py_file):
-    """Cache folders for a package function, in order of preference."""
+    """Yield the cache folders for a package function, in order of preference."""
     rel = relative_dir(py_file)
     build = os.environ.get(BUILD_ENV)
     if build:
-        return [os.path.join(build, rel)]
-    out = []
+        yield os.path.join(build, rel)
+        return
     if config.CACHE_DIR:
-        out.append(os.path.join(config.CACHE_DIR, 'orientrack_ros', rel))
-    out.append(os.path.join(os.path.dirname(py_file), '__pycache__'))
-    out.append(os.path.join(user_cache_root(), rel))
-    tmp = _private_temp_root()
+        yield os.path.join(config.CACHE_DIR, 'orientrack_ros', rel)
+    yield os.path.join(os.path.dirname(py_file), '__pycache__')
+    yield os.path.join(user_cache_root(), rel)
+    tmp = _private_temp_root()   # only when the others failed: it creates a folder
     if tmp is not None:
-        out.append(os.path.join(tmp, rel))
-    return out
+        yield os.path.join(tmp, rel)
 
 
 def filename_base(py_func, py_file):
@@ -191,7 +196,7 @@ def seed_from_shipped(py_func, py_file, cache_path, stamp):
     return copied
 
 
-class PackageCacheLocator(caching._CacheLocator):
+class PackageCacheLocator(_LOCATOR_BASE or object):
     """numba cache locator for the functions of this package (see the module docstring)."""
 
     _orientrack = True
@@ -235,7 +240,12 @@ class PackageCacheLocator(caching._CacheLocator):
 
 def install():
     """Put :class:`PackageCacheLocator` first in numba's locator list (idempotent)."""
-    impl = getattr(caching, 'CacheImpl', None) or caching._CacheImpl
+    if not COMPATIBLE:
+        import warnings
+        warnings.warn(f'orientrack_ros: numba {numba.__version__} lacks the cache internals '
+                      'the shipped kernel cache needs: kernels compile on first use')
+        return
+    impl = _CACHE_IMPL
     classes = [c for c in impl._locator_classes if not getattr(c, '_orientrack', False)]
     impl._locator_classes = [PackageCacheLocator] + classes
 
