@@ -12,12 +12,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
+from ..core import warmup
 from ..core.errors import OrientrackError
 from ..core.panorama import (BLENDS, CORRECTION_GAIN, DEFAULT_BLEND, MAX_CORRECTION_STEP,
                              PROJECTIONS, RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera,
                              Mosaic)
 from ..core.registration import REASONS
-from ..core.registration import warm_up as registration_warm_up
 from ..core.sync import GapCounter, OrientationBuffer
 from ..io.images import save_panorama  # noqa: F401 (also this module's API)
 from . import conversions as conv
@@ -28,21 +28,8 @@ from .params import declare, log_effective, result
 
 
 def warm_up(mosaic):
-    """Compile every kernel the mosaic uses (paint, register, render) on a small canvas.
-
-    Then the first frames are not stalled by numba: compiling the registration kernels
-    alone takes over a second with a cold cache. Registration is compiled whatever
-    ``registration`` says, since it can be switched on at run time.
-    """
-    registration_warm_up()
-    cam = Camera.from_hfov(64, 48, 60.0)
-    frame = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    for blend in BLENDS:
-        m = Mosaic(256, 128, mosaic.projection, blend, mosaic.extrinsic,
-                   registration='rotation', register_age=1)
-        for yaw in (0.0, 0.002, 0.004, 0.006):
-            m.add(frame, [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)], cam)
-        m.render()
+    """Compile (or load from the cache) every kernel the mosaic uses: :func:`warmup.mosaic`."""
+    warmup.mosaic(mosaic.projection, mosaic.extrinsic)
 
 
 class MosaicNode(Node):
