@@ -82,7 +82,7 @@ def test_install_ships_a_compiled_cache_of_every_node_kernel():
     d = shipped(INSTALLED)
     names = os.listdir(d)
     for kernel in ('_kernel.ukf_step', '_kernel.run_batch', 'panorama._paint',
-                   'panorama._sample', '_smoother.forward', '_smoother.backward',
+                   'registration._gn_accumulate', '_smoother.forward', '_smoother.backward',
                    'blending._compose'):
         assert any(n.startswith(kernel + '-') and n.endswith('.nbi') for n in names), kernel
     assert any(n.endswith('.nbc') for n in names)

@@ -268,40 +268,6 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
     return n, fresh
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _sample(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, out, wout,
-            mode, acc, wsum, wta, canvas, age, max_idx):
-    """Grey values over a rows x cols patch of the footprint.
-
-    The frame's in ``out`` (``wout`` = 1 where the frame sees the pixel) and the canvas's
-    in ``canvas`` (NaN where unpainted).
-    """
-    h, w = frame.shape[0], frame.shape[1]
-    for ir in prange(rows.shape[0]):
-        r = rows[ir]
-        se, ce = sin_el[r], cos_el[r]
-        for ic in range(cols.shape[0]):
-            c = cols[ic]
-            out[ir, ic] = 0.0
-            wout[ir, ic] = 0.0
-            ws = wsum[r, c]
-            if ws <= 0.0 or age[r, c] > max_idx:   # unpainted, or painted too recently
-                canvas[ir, ic] = np.nan
-            elif mode >= 2:   # two_band, seam: the sharp mosaic
-                canvas[ir, ic] = (wta[r, c, 0] + wta[r, c, 1] + wta[r, c, 2]) / 3.0
-            elif mode == 1:
-                canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (3.0 * ws)
-            else:
-                canvas[ir, ic] = (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / 3.0
-            px, py = _project(m, fx, fy, cx, cy, ce, se, cos_az[c], sin_az[c], w, h)
-            if px < 0.0:
-                continue
-            v = _bilinear(frame, px, py, 0) + _bilinear(frame, px, py, 1) + _bilinear(
-                frame, px, py, 2)
-            out[ir, ic] = v / 3.0
-            wout[ir, ic] = 1.0
-
-
 class Mosaic:
     """An incremental panorama: :meth:`add` frames with their orientation, :meth:`render`.
 
