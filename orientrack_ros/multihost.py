@@ -64,12 +64,15 @@ class _Child:
             return f.read()
 
     def wait_for_output(self, text, timeout):
+        """Wait for ``text`` (or any of a tuple of texts) in the output."""
+        texts = (text,) if isinstance(text, str) else tuple(text)
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if text in self.output():
+            out = self.output()
+            if any(t in out for t in texts):
                 return True
             if self.proc.poll() is not None:
-                return text in self.output()
+                return any(t in self.output() for t in texts)
             time.sleep(0.1)
         return False
 
@@ -190,7 +193,10 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
             sampler = threading.Thread(target=_rss_sampler, args=(
                 [ukf, mosaic, replay], 0.5, rss, stop_rss), daemon=True)
             sampler.start()
-            if not replay.wait_for_output('playing', 60):
+            # the replay plays once its subscribers are matched and discovery settled
+            # (wait_for_subscribers, wait_for_discovery): the cut is timed from then
+            if not replay.wait_for_output(('discovery settled after', 'playing after waiting'),
+                                          120):
                 raise OrientrackError(f'bag_replay did not start playing: '
                                       f'{replay.output()[-2000:]}')
             t_play = time.time()
