@@ -180,8 +180,7 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
                 os.path.join(bindir, 'mosaic_node'), '--ros-args', '--params-file',
                 station_yaml, '-p', 'save_on_shutdown:=true', '-p', f'save_path:={pano}',
                 '-p', 'diagnostics_period:=0.25',
-                *(['-p', f'image_transport:={image_transport}']
-                  if image_transport != 'raw' else []),
+                '-p', f'image_transport:={image_transport}',
                 *[a for p in station_params for a in ('-p', p)]])
             for c in (ukf, mosaic, probe_s, probe_r):
                 if not c.wait_for_output('subscribed' if c in (ukf, mosaic) else 'probe ready',
@@ -341,11 +340,15 @@ def summarize(rec, reference=None):
     s['rss_mb'] = {n: (v[0][1], v[-1][1]) for n, v in rss.items() if v}
     cut = rec.get('cut')
     if cut:
-        s.update(_cut_figures(rec, cut, st, sr, sent, mos, rss))
+        s.update(_cut_figures(rec, cut, st, sr, sent, mos, rss,
+                              s.get('latency_ms_p99', 0.0) / 1e3))
     return s
 
 
-def _cut_figures(rec, cut, st, sr, sent, mos, rss):
+def _cut_figures(rec, cut, st, sr, sent, mos, rss, in_flight_s=0.0):
+    """What the cut took. ``in_flight_s`` (the link's p99 latency) widens the window back
+    from the moment the link went down: samples sent that long before it were still in the
+    link's queue, and a link that goes down drops its queue."""
     t_down, t_up = cut['t_down'], cut['t_up']
     f = {'cut_s': t_up - t_down}
     after = sr > t_up
@@ -358,6 +361,10 @@ def _cut_figures(rec, cut, st, sr, sent, mos, rss):
         f['orient_sent_during_cut'] = int(np.count_nonzero(during))
         f['orient_lost_during_cut'] = int(sum(1 for t in np.round(sent[during], 6)
                                               if t not in got))
+        reach = (sent + off >= t_down - max(0.0, in_flight_s)) & (sent + off < t_up)
+        f['orient_in_flight_s'] = float(max(0.0, in_flight_s))
+        f['orient_lost_to_cut'] = int(sum(1 for t in np.round(sent[reach], 6)
+                                          if t not in got))
     before = _last_at(mos, t_down)
     at_up = _last_at(mos, t_up)
     f0 = _num(at_up.get('frames_received'))
@@ -409,9 +416,10 @@ def table(rows):
 def cut_table(rows):
     """Markdown table of the cut figures of the runs that had one."""
     lines = ['| condition | cut s | orientation back after s | frames back / painting back '
-             'after s | orientations lost in the cut (mosaic counted) | frames missing '
+             'after s | orientations lost in the cut (mosaic counted) | lost incl. in flight '
+             'at the cut (in-flight window s) | frames missing '
              '(counted) | resets mosaic / ukf | RSS growth while down MB | exit codes |',
-             '|---|---|---|---|---|---|---|---|---|']
+             '|---|---|---|---|---|---|---|---|---|---|']
     for s in rows:
         if 'cut_s' not in s:
             continue
@@ -420,7 +428,8 @@ def cut_table(rows):
             f'| {s["condition"]} | {s["cut_s"]:.1f} | {s["orient_back_after_s"]:.2f} | '
             f'{s["frames_back_after_s"]:.2f} / {s["painting_back_after_s"]:.2f} | '
             f'{s.get("orient_lost_during_cut", "-")} of {s.get("orient_sent_during_cut", "-")}'
-            f' ({s["missing_orientations_cut"]}) | {s["missing_frames_cut"]} | '
+            f' ({s["missing_orientations_cut"]}) | {s.get("orient_lost_to_cut", "-")} '
+            f'({s.get("orient_in_flight_s", 0.0):.2f}) | {s["missing_frames_cut"]} | '
             f'{s["mosaic_resets"]} / {s["ukf_resets"]} | {rss} | '
             f'{sorted(set(s["exit_codes"].values()))} |')
     return '\n'.join(lines)

@@ -215,6 +215,39 @@ def test_frames_without_orientation_are_dropped_and_counted(mosaic):
     assert g['peer'].wait_for(lambda: diag(g).get('drops.no_orientation') == '3', 5), diag(g)
 
 
+def test_frames_lost_upstream_are_counted_against_camera_info(mosaic):
+    # a link too thin for the images: every camera_info arrives, one image in ten (at
+    # irregular times, so the image stamps alone no longer show the camera's rate)
+    from sensor_msgs.msg import CameraInfo
+    g = mosaic
+    info_pub = g['peer'].node.create_publisher(CameraInfo, 'camera/camera_info', RELIABLE)
+    assert g['peer'].wait_for_subscriber(info_pub), g['node'].output()
+    scene = P.procedural_scene(W, H, seed=3)
+    rng = np.random.default_rng(4)
+    ts = np.round(500.0 + np.arange(120) / 15.0, 6)
+    keep = rng.random(ts.size) < 0.1
+    keep[-1] = True
+    for k, t in enumerate(ts):
+        g['q'].publish(q_msg(t - 0.003, trajectory(np.array([t - 0.003]))[0]))
+        info = CameraInfo()
+        set_stamp(info, t)
+        info.header.frame_id = 'camera_optical'
+        info.width, info.height = CAM.width, CAM.height
+        info.k = [CAM.fx, 0.0, CAM.cx, 0.0, CAM.fy, CAM.cy, 0.0, 0.0, 1.0]
+        info_pub.publish(info)
+        if keep[k]:
+            view = P.render_view(scene, trajectory(np.array([t]))[0], CAM, supersample=1)
+            g['img'].publish(img_msg(t, view))
+        g['q'].publish(q_msg(t + 0.003, trajectory(np.array([t + 0.003]))[0]))
+        time.sleep(0.01)
+    lost = int(np.count_nonzero(~keep))
+    assert g['peer'].wait_for(lambda: diag(g).get('missing_input_frames') == str(lost), 10), \
+        f"{diag(g)} lost {lost}"
+    v = diag(g)
+    assert v['missing_input_frames_by_camera_info'] == str(lost)
+    assert int(v['frames_received']) == int(np.count_nonzero(keep))
+
+
 def test_sigterm_saves_the_panorama(mosaic):
     g = mosaic
     scene = P.procedural_scene(W, H, seed=3)

@@ -21,12 +21,25 @@ WHY = netns.unavailable()
 pytestmark = pytest.mark.skipif(WHY is not None, reason=f'no network namespaces: {WHY}')
 
 #: the split-graph runs need Fast DDS to discover across the veth through ROS_STATIC_PEERS.
-#: On the development machine that stopped working late in a session (the station was
-#: never matched within 60 s, three runs in a row, after passing earlier the same day);
-#: the cause is not found yet (issue "Across machines"), so they run on request only
-SPLIT = pytest.mark.skipif(os.environ.get('ORIENTRACK_MULTIHOST') != '1', reason=(
-    'split graph over two namespaces: set ORIENTRACK_MULTIHOST=1 (cross-namespace discovery '
-    'is intermittent on some machines, cause not found yet)'))
+#: On the development machine that once stopped working late in a session (the station
+#: was never matched within 60 s, three runs in a row, after passing earlier the same day;
+#: it worked again on a fresh machine, cause not found). A run where the replay never
+#: saw the station at all is skipped with that reason (see _discovered); every other
+#: outcome is asserted. ORIENTRACK_MULTIHOST=0 skips the split-graph runs.
+SPLIT = pytest.mark.skipif(os.environ.get('ORIENTRACK_MULTIHOST', '1') == '0', reason=(
+    'split graph over two namespaces switched off (ORIENTRACK_MULTIHOST=0)'))
+
+
+def _discovered(rec):
+    """Skip the test if discovery never crossed the veth (the replay waited in vain for
+    the station's subscribers and the station heard nothing); else return."""
+    log_path = os.path.join(rec['logs'], 'bag_replay.log')
+    replay = open(log_path).read() if os.path.isfile(log_path) else ''
+    heard = rec.get('station_probe', {}).get('orientation_stamps')
+    if 'no subscriber on' in replay and not heard:
+        pytest.skip('Fast DDS did not discover across the veth (ROS_STATIC_PEERS) within '
+                    'the replay\'s wait; the station heard nothing: ' + replay[-600:])
+
 
 FPS, W, H, SECONDS = 10.0, 320, 240, 20.0
 CUT_AT, CUT = 6.0, 5.0
@@ -117,6 +130,7 @@ def test_split_graph_over_a_good_link_survives_a_5_s_cut(bag, reference, tmp_pat
     rec = M.run_split(bag, str(tmp_path), condition='good', cut_at=CUT_AT, cut_seconds=CUT,
                       domain_id=int(os.environ['ROS_DOMAIN_ID']))
     assert not _ours()
+    _discovered(rec)
     s = M.summarize(rec, reference)
     ref = M.summarize(reference)
     report = M.table([ref, s]) + '\n' + M.cut_table([s])
@@ -131,7 +145,9 @@ def test_split_graph_over_a_good_link_survives_a_5_s_cut(bag, reference, tmp_pat
     assert s['orient_sent'] == s['ukf_published'] > 0.9 * (SECONDS - 1) * 200, report
     assert s['orient_received'] + s['orient_lost'] == s['orient_sent'], report
     assert s['orient_lost_during_cut'] > 0.9 * s['orient_sent_during_cut'] > 0.9 * CUT * 180
-    lost_outside = s['orient_lost'] - s['orient_lost_during_cut']
+    # samples still queued in the link when it went down (up to its p99 latency before
+    # the cut) are the cut's too; everything else arrives
+    lost_outside = s['orient_lost'] - s['orient_lost_to_cut']
     assert lost_outside <= 0.01 * s['orient_sent'], report
     _counters_account_for_every_sample(s, report)
     assert s['missing_orientations'] >= 0.95 * s['orient_lost_during_cut'], report
@@ -160,6 +176,7 @@ def test_bad_link_with_paced_camera_keeps_orientation_flowing(bag, reference, tm
     rec = M.run_split(bag, str(tmp_path), condition='bad', pacing=6.0,
                       domain_id=int(os.environ['ROS_DOMAIN_ID']))
     assert not _ours()
+    _discovered(rec)
     s = M.summarize(rec, reference)
     report = M.table([s])
     assert set(rec['exit_codes'].values()) == {0}, (rec['exit_codes'], rec['logs'])
@@ -170,6 +187,9 @@ def test_bad_link_with_paced_camera_keeps_orientation_flowing(bag, reference, tm
     assert s['latency_ms_p50'] < 1000.0, report
     # some frames get through and are painted; fewer than sent (the link cannot carry them)
     assert 0 < s['frames_received'] < s['frames_sent'], report
+    # every frame sent was received or is counted missing (against camera_info, which
+    # gets through where the images do not)
+    assert s['frames_received'] + s['missing_input_frames'] >= s['frames_sent'] - 3, report
     assert s['frames_painted'] > 0 and s['coverage'] > 0, report
     assert abs(s['frames_painted'] + sum(s['drops'].values()) - s['frames_received']) <= 2, \
         report

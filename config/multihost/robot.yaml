@@ -6,7 +6,8 @@
 #   orientation (ukf_node -> mosaic_node): reliable depth 100 offered, read best effort
 #     depth 200 on the station: a lost sample is never resent (the mosaic interpolates
 #     over it and counts it in missing_orientations), so a lossy link adds no latency.
-#   camera/image_raw: reliable depth 10 offered (the driver's, or the replay's default);
+#   camera/image_raw/compressed (the station's default; camera/image_raw if it is set
+#   to raw): reliable depth 10 offered (the driver's, or the replay's default);
 #     the station reads it 'auto' (reliable) with depth 5: at most 10 frames are kept for
 #     resending, so a cut or a slow link costs memory of 10 frames, never more.
 #   imu/data_raw, /clock: robot-local (nothing on the station subscribes to them).
@@ -19,5 +20,6 @@ ukf_node:
 bag_replay:
   ros__parameters:
     # start when ukf_node and the station's mosaic_node are matched across the link
-    wait_for_subscribers: ['/imu/data_raw', '/camera/image_raw']
+    # (whichever of the two camera topics the bag holds)
+    wait_for_subscribers: ['/imu/data_raw', '/camera/image_raw', '/camera/image_raw/compressed']
     wait_timeout: 60.0

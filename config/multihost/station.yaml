@@ -10,6 +10,11 @@ mosaic_node:
     # orientation is read best effort depth 200 (fixed in the node): samples lost on the
     # link are interpolated over and counted (missing_orientations)
     # camera frames: reliable once the driver offers it; depth 5
+    # frames cross the link as image_transport's compressed (JPEG) topic,
+    # camera/image_raw/compressed: 640x480 rgb8 at 30 frames/s is ~220 Mbit/s raw, more
+    # than any Wi-Fi carries, ~10 Mbit/s as JPEG. Camera drivers built on image_transport
+    # publish both; for a raw-only source set image_transport:=raw (and expect drops).
+    image_transport: 'compressed'
     image_reliability: 'auto'
     image_depth: 5
     # frames reach the station later than their orientation over a slow link: they find

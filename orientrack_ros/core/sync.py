@@ -231,3 +231,119 @@ class GapCounter:
                 self.period = fit
                 return
         self.period = p
+
+
+class PairedStamps:
+    """Frames lost before a node, counted against their companion stream.
+
+    A camera driver publishes one ``camera_info`` per image with the image's stamp (the
+    image_transport convention). ``camera_info`` is a few hundred bytes: over a link too
+    thin for the images it still arrives, so the stamps seen on it and never on an image
+    are the frames lost, however few images get through (where inferring losses from the
+    image stamps alone fails: their steps no longer show the source's rate).
+
+    A companion stamp counts as lost once an image with a later stamp arrived (a single
+    DDS writer delivers in order), once it is ``horizon`` seconds older than the newest
+    companion stamp, or once it waited ``horizon`` seconds of the caller's clock (see
+    :meth:`expire`: the stream's last frames); an image that turns up after all is
+    taken back off the count.
+    The count is used only while it is trustworthy: at least ``min_paired`` of the
+    images received so far had a companion with the same stamp (a driver that publishes
+    ``camera_info`` at its own rate, or latched once, is not counted against).
+    """
+
+    def __init__(self, horizon=2.0, max_len=4096, min_paired=0.9):
+        self.horizon = float(horizon)
+        self.min_paired = float(min_paired)
+        self._open = collections.OrderedDict()     # companion stamps with no image yet
+        self._lost = collections.OrderedDict()     # stamps counted lost (bounded memory)
+        self._unpaired = collections.OrderedDict()  # images whose companion is not here yet
+        self._max = int(max_len)
+        self._newest_info = None
+        self._newest_image = None
+        self.images = 0      #: images seen
+        self.paired = 0      #: images whose stamp came on the companion stream
+        self.lost = 0        #: companion stamps with no image: frames lost
+
+    @staticmethod
+    def _key(t):
+        return round(float(t), 6)
+
+    @property
+    def trusted(self):
+        """True while nearly every image had a companion: the count means something."""
+        return self.images >= 5 and self.paired >= self.min_paired * self.images
+
+    @property
+    def missing(self):
+        """Frames lost, or None while the companion stream does not pair with images."""
+        return self.lost if self.trusted else None
+
+    def info(self, t, now=None):
+        """A companion (``camera_info``) stamp arrived (at ``now`` on the caller's clock)."""
+        k = self._key(t)
+        if k in self._lost or k in self._open:
+            return
+        if self._unpaired.pop(k, None) is not None:
+            self.paired += 1        # its image came first
+            return
+        if self._newest_image is not None and k < self._newest_image:
+            self._lost[k] = True    # a later image came already: this one never will
+            self.lost += 1
+            self._bound(self._lost)
+            return
+        self._open[k] = now
+        if self._newest_info is None or k > self._newest_info:
+            self._newest_info = k
+        self._expire(self._newest_info - self.horizon)
+        while len(self._open) > self._max:
+            self._close(next(iter(self._open)))
+
+    def image(self, t):
+        """An image stamp arrived: pair it, and close every older open stamp as lost."""
+        k = self._key(t)
+        self.images += 1
+        if k in self._open:
+            del self._open[k]
+            self.paired += 1
+        elif self._lost.pop(k, None) is not None:
+            self.paired += 1
+            self.lost -= 1          # it came after all (late, over a slow link)
+        else:
+            self._unpaired[k] = True
+            self._bound(self._unpaired)
+        if self._newest_image is None or k > self._newest_image:
+            self._newest_image = k
+        self._expire(k)
+
+    def expire(self, now):
+        """Close as lost the companion stamps that arrived ``horizon`` s before ``now``."""
+        while self._open:
+            k, arrived = next(iter(self._open.items()))
+            if arrived is None or now - arrived < self.horizon:
+                break
+            self._close(k)
+
+    def _expire(self, before):
+        while self._open:
+            k = next(iter(self._open))
+            if k >= before:
+                break
+            self._close(k)
+
+    def _close(self, k):
+        del self._open[k]
+        self._lost[k] = True
+        self.lost += 1
+        self._bound(self._lost)
+
+    def _bound(self, d):
+        while len(d) > self._max:
+            d.popitem(last=False)
+
+    def clear(self):
+        """Forget the open stamps (a time jump); the count so far stays."""
+        self._open.clear()
+        self._lost.clear()
+        self._unpaired.clear()
+        self._newest_info = self._newest_image = None

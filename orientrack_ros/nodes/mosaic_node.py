@@ -18,7 +18,7 @@ from ..core.panorama import (BLENDS, CORRECTION_GAIN, DEFAULT_BLEND, MAX_CORRECT
                              PROJECTIONS, RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera,
                              Mosaic)
 from ..core.registration import REASONS
-from ..core.sync import GapCounter, OrientationBuffer
+from ..core.sync import GapCounter, OrientationBuffer, PairedStamps
 from ..io.images import save_panorama  # noqa: F401 (also this module's API)
 from . import conversions as conv
 from . import qos
@@ -151,6 +151,9 @@ class MosaicNode(Node):
         # frames lost before the node; a low quantile of the steps as the period: a slow
         # best-effort consumer loses most frames, so most steps span several periods
         self.gaps = GapCounter(quantile=0.1, hold=3, window=100)
+        # frames lost upstream, counted against camera_info's stamps (while each image
+        # has its camera_info; see missing_input_frames in the diagnostics)
+        self.paired = PairedStamps()
         # orientation samples lost before the node (a lossy link; interpolated over)
         self.orient_gaps = GapCounter(quantile=0.5, hold=20)
         self.world_frame = 'odom'
@@ -265,6 +268,7 @@ class MosaicNode(Node):
     def _reset(self, why, canvas=True):
         with self._lock:
             self.buffer.clear()
+            self.paired.clear()
             for _ in range(len(self.pending) + len(self.ready)):
                 self.drops.drop('reset', 'frame pending at a reset')
             self.pending.clear()
@@ -332,6 +336,9 @@ class MosaicNode(Node):
             self._process_pending()
 
     def _on_info(self, msg):
+        t = conv.stamp_to_sec(msg.header.stamp)
+        if t != 0.0:
+            self.paired.info(t, time.monotonic())
         k = conv.camera_info_intrinsics(msg)
         if k is None:
             self.drops.drop('bad_camera_info', 'K is not set')
@@ -361,6 +368,8 @@ class MosaicNode(Node):
     def _handle_image(self, msg):
         self.frames_in += 1
         self._rate_imgs.append(time.monotonic())
+        if msg.header.stamp.sec or msg.header.stamp.nanosec:
+            self.paired.image(conv.stamp_to_sec(msg.header.stamp))   # it arrived
         try:
             rgb = self._decode(msg)
         except conv.BadImage as e:
@@ -528,6 +537,7 @@ class MosaicNode(Node):
         now = time.monotonic()
         rate = sum(1 for t in self._rate_imgs if now - t <= 2.0) / 2.0
         p50, p99, pmax = self.paint_time.percentiles()
+        self.paired.expire(time.monotonic())   # the stream's last frames
         cov = float(np.count_nonzero(self.mosaic.wsum)) / self.mosaic.wsum.size
         level, message = DiagnosticStatus.OK, 'running'
         if self.frames_in == 0:
@@ -542,7 +552,13 @@ class MosaicNode(Node):
             'panoramas_published': self.published,
             'dropped': self.drops.total(),
             **self.drops.as_dict(),
-            'missing_input_frames': self.gaps.missing,
+            # the larger of two lower bounds: camera_info stamps with no image (exact
+            # while camera_info gets through; a cut takes both), and the image stamps'
+            # steps (exact while enough images arrive to show the camera's rate)
+            'missing_input_frames': max(self.gaps.missing, self.paired.missing or 0),
+            'missing_input_frames_by_stamp_gaps': self.gaps.missing,
+            'missing_input_frames_by_camera_info': (self.paired.missing if self.paired.trusted
+                                                    else 'untrusted'),
             'newest_frame_stamp': (f'{self._last_img_stamp:.6f}' if self._last_img_stamp
                                    is not None else 'none'),
             'pending': len(self.pending),
