@@ -346,9 +346,12 @@ def summarize(rec, reference=None):
 
 
 def _cut_figures(rec, cut, st, sr, sent, mos, rss, in_flight_s=0.0):
-    """What the cut took. ``in_flight_s`` (the link's p99 latency) widens the window back
-    from the moment the link went down: samples sent that long before it were still in the
-    link's queue, and a link that goes down drops its queue."""
+    """Return what the cut took.
+
+    ``in_flight_s`` (the link's p99 latency) widens the window back from the moment the
+    link went down: samples sent that long before it were still in the link's queue, and
+    a link that goes down drops its queue.
+    """
     t_down, t_up = cut['t_down'], cut['t_up']
     f = {'cut_s': t_up - t_down}
     after = sr > t_up

@@ -280,7 +280,7 @@ class PairedStamps:
         return self.lost if self.trusted else None
 
     def info(self, t, now=None):
-        """A companion (``camera_info``) stamp arrived (at ``now`` on the caller's clock)."""
+        """Take a companion (``camera_info``) stamp, arrived at ``now`` on the caller's clock."""
         k = self._key(t)
         if k in self._lost or k in self._open:
             return
@@ -300,7 +300,7 @@ class PairedStamps:
             self._close(next(iter(self._open)))
 
     def image(self, t):
-        """An image stamp arrived: pair it, and close every older open stamp as lost."""
+        """Take an image stamp: pair it, and close every older open stamp as lost."""
         k = self._key(t)
         self.images += 1
         if k in self._open:
