@@ -65,12 +65,14 @@ class Proc:
     The tests use the same class to run nodes for real.
     """
 
-    def __init__(self, name, args=(), log_dir=None, env=None):
+    def __init__(self, name, args=(), log_dir=None, env=None, argv=None):
+        """Start the installed executable ``name`` with ``args``, or ``argv`` as given."""
         import tempfile
         self.name = name
         self.log_path = os.path.join(log_dir or tempfile.mkdtemp(), f'{name}.log')
         self._log = open(self.log_path, 'w')
-        self.proc = subprocess.Popen([executable(name), *args], stdout=self._log,
+        self.proc = subprocess.Popen(list(argv) if argv is not None else
+                                     [executable(name), *args], stdout=self._log,
                                      stderr=subprocess.STDOUT, start_new_session=True,
                                      env=env if env is not None else dict(os.environ))
 
@@ -82,13 +84,14 @@ class Proc:
             return f.read()
 
     def wait_for_output(self, text, timeout=20.0):
-        """Wait until ``text`` is in the output; return whether it came."""
+        """Wait for ``text`` (or any of a tuple of texts) in the output; True if it came."""
+        texts = (text,) if isinstance(text, str) else tuple(text)
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            if text in self.output():
+            if any(t in self.output() for t in texts):
                 return True
             if self.proc.poll() is not None:
-                return text in self.output()
+                return any(t in self.output() for t in texts)
             time.sleep(0.05)
         return False
 

@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from .core.errors import OrientrackError
-from .demo import config_file, ros_env
+from .demo import Proc, config_file, ros_env
 
 ROBOT_NODES = ('ukf_node', 'bag_replay')
 STATION_NODES = ('mosaic_node',)
@@ -46,48 +46,6 @@ def paced_profile(path, mbit_s, period_ms=10):
     with open(path, 'w') as f:
         f.write(text)
     return path
-
-
-class _Child:
-    """A process (in a namespace), its own process group, output in a log file."""
-
-    def __init__(self, name, argv, log_dir):
-        self.name = name
-        self.log_path = os.path.join(log_dir, f'{name}.log')
-        self._log = open(self.log_path, 'w')
-        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-
-    def output(self):
-        self._log.flush()
-        with open(self.log_path) as f:
-            return f.read()
-
-    def wait_for_output(self, text, timeout):
-        """Wait for ``text`` (or any of a tuple of texts) in the output."""
-        texts = (text,) if isinstance(text, str) else tuple(text)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            out = self.output()
-            if any(t in out for t in texts):
-                return True
-            if self.proc.poll() is not None:
-                return any(t in self.output() for t in texts)
-            time.sleep(0.1)
-        return False
-
-    def stop(self, timeout=20.0):
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGINT)
-                self.proc.wait(timeout)
-            except ProcessLookupError:
-                pass
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
 
 
 def _rss_sampler(children, period, out, stop):
@@ -162,7 +120,7 @@ def run_split(bag, out, condition='good', cut_at=None, cut_seconds=5.0, single_h
                                       'RMW_FASTRTPS_PUBLICATION_MODE') if k in e}
 
         def start(name, ns, argv):
-            c = _Child(name, link.exec_argv(ns, argv, env(ns)), logs)
+            c = Proc(name, log_dir=logs, argv=link.exec_argv(ns, argv, env(ns)))
             children.append(c)
             return c
 
