@@ -146,14 +146,24 @@ def run_graph(bag, out, rate=1.0, single_process=False, domain_id=None, timeout=
                    '-p', f'image_transport:={"compressed" if compressed else "raw"}']
     if blend:   # else the node's default
         mosaic_args += ['-p', f'blend:={blend}']
+    from .io.importers import GT_TOPIC
+    from .nodes.recorder import DEFAULT_TOPICS
+    # the recorder also takes the ground truth from the replay, and the replay waits for
+    # that subscription too: once it is matched, the recorder's participant and the
+    # graph's know each other, and the recorder subscribed to the consumers' outputs in
+    # the same discovery pass (it subscribes to every requested topic it sees), so their
+    # first outputs are recorded (else a late discovery loses up to 3 s of them)
     replay_args = ['-p', f'bag:={os.path.abspath(bag)}', '-p', f'rate:={rate}',
-                   '-p', f"wait_for_subscribers:=['/imu/data_raw', '{img_topic}']",
-                   '-p', 'wait_timeout:=60.0']
+                   '-p', f"wait_for_subscribers:=['/imu/data_raw', '{img_topic}', "
+                   f"'{GT_TOPIC}']", '-p', 'wait_timeout:=60.0']
+    rec_topics = "['" + "', '".join([*DEFAULT_TOPICS, GT_TOPIC]) + "']"
+
     procs = []
     codes = {}
     t0 = time.monotonic()
     try:
-        procs.append(Proc('recorder', ['--ros-args', '-p', f'output:={rec_bag}'], logs, env))
+        procs.append(Proc('recorder', ['--ros-args', '-p', f'output:={rec_bag}',
+                                       '-p', f'topics:={rec_topics}'], logs, env))
         if single_process:
             graph = Proc('orientrack_graph', ['--sim-time', '--ros-args', *_params('ukf_node'),
                                               *_params('mosaic_node'), *_params('bag_replay'),
@@ -271,6 +281,7 @@ def run_demo(out='out/demo', duration=40.0, rate=1.0, seed=0, bag=None, single_p
     report['mosaic'] = _diag(diags, 'panorama')
     report['inputs'] = int(inp.imu_t.shape[0]) if inp.imu_t is not None else 0
     report['estimates'] = int(res.est_t.shape[0])
+    report['est_topic'] = res.est_topic
     report['total_s'] = time.monotonic() - t_start
     text = demo_report(report, single_process, rate)
     with open(os.path.join(out, 'report.md'), 'w') as f:
@@ -298,7 +309,7 @@ def demo_report(r, single_process, rate):
     lines += ['## Nodes (their last /diagnostics)', '',
               '| | value |', '|---|---|',
               f'| IMU samples in the bag | {r["inputs"]} |',
-              f'| orientations published | {r["estimates"]} |',
+              f'| orientations recorded ({r.get("est_topic", "?")}) | {r["estimates"]} |',
               f'| ukf_node inputs dropped | {u.get("dropped", "?")} |',
               f'| ukf_node latency receive->publish p50 / p99 | {u.get("latency_p50_ms", "?")} / '
               f'{u.get("latency_p99_ms", "?")} ms |',
