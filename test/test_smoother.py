@@ -140,3 +140,42 @@ def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
     assert (tmp_path / 'smooth' / 'orientation.png').stat().st_size > 10000
     bad = _cli('evaluate', bag, '--smooth', '--estimate', bag, '--out', tmp_path / 'bad')
     assert bad.returncode == 2 and '--smooth' in bad.stderr
+
+
+def test_frozen_stretch_grows_over_stuck_neighbours_only():
+    from orientrack_ros.core import _kernel as K
+    from orientrack_ros.core._smoother import frozen_stretches
+    n = 60
+    flags = np.zeros(n, np.int64)
+    flags[30:35] = K.F_FROZEN          # flagged once the window is full: 21..34 frozen
+    gyro = np.random.default_rng(1).normal(0, 0.5, (n, 3))
+    gyro[15:40] = [0.2, 0.15, 0.14]    # the stuck output, a little longer both ways
+    gyro[38] += [0.01, 0.0, -0.01]     # within one count of it: still stuck
+    plain = frozen_stretches(flags)
+    assert np.array_equal(np.nonzero(plain)[0], np.arange(21, 35))
+    grown = frozen_stretches(flags, gyro, 0.024)
+    assert np.array_equal(np.nonzero(grown)[0], np.arange(15, 40))
+
+
+def test_heading_is_held_across_a_frozen_stretch_and_tilt_kept():
+    from orientrack_ros.core import quaternion as quat
+    from orientrack_ros.core._smoother import heading_of, hold_heading
+    rng = np.random.default_rng(4)
+    n = 50
+    q = quat.normalize(quat.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)))
+    stretch = np.zeros(n, bool)
+    stretch[20:30] = True
+    h = hold_heading(q, stretch)
+    np.testing.assert_allclose(h[:20], q[:20])
+    up = np.array([0.0, 0.0, 1.0])
+    # tilt (the body's view of the vertical) unchanged everywhere
+    np.testing.assert_allclose(quat.rotate_inverse(h, up), quat.rotate_inverse(q, up),
+                               atol=1e-12)
+    # no heading change from the sample before the stretch to the one after
+    np.testing.assert_allclose(heading_of(h[20:31]), heading_of(h[19]), atol=1e-12)
+    # after the stretch: the estimate turned about the vertical as one piece
+    turn = quat.multiply(h[30:], quat.conjugate(q[30:]))
+    turn *= np.sign(turn[:, 3:])
+    np.testing.assert_allclose(turn, np.tile(turn[0], (n - 30, 1)), atol=1e-12)
+    np.testing.assert_allclose(turn[:, :2], 0.0, atol=1e-12)
+    assert abs(heading_of(q[30]) - heading_of(q[19])) > 1e-3   # the test moved something

@@ -42,21 +42,87 @@ import math
 import numpy as np
 
 from . import _kernel as K
+from . import quaternion as quat
 from ._kernel import njit
 
 
-def frozen_stretches(flags):
+def frozen_stretches(flags, gyro=None, tolerance=0.0):
     """(N,) bool: the samples of the frozen-gyro stretches the causal detector found.
 
     The detector flags a sample once its whole window (``FROZEN_WINDOW`` samples) looks
     frozen, so offline each flagged sample marks the window before it too: the first
     samples of a stretch, and short gaps in it, that the causal filter integrated.
+    With ``gyro`` (N, 3) each stretch also grows over its neighbours whose every axis
+    reads within ``tolerance`` (rad/s) of the stretch's median output: the detector
+    misses the samples of a frozen stretch where the board moves too little to
+    contradict the frozen rate, and a stuck output is stuck whatever the board does.
     """
     fr = (np.asarray(flags) & K.F_FROZEN) != 0
     out = fr.copy()
     for k in np.nonzero(fr)[0]:
         out[max(0, k - K.FROZEN_WINDOW + 1):k] = True
+    if gyro is None or not out.any():
+        return out
+    n = out.shape[0]
+    for a, b in _runs(out):
+        med = np.median(gyro[a:b], axis=0)
+        while a > 0 and np.all(np.abs(gyro[a - 1] - med) <= tolerance):
+            a -= 1
+        while b < n and np.all(np.abs(gyro[b] - med) <= tolerance):
+            b += 1
+        out[a:b] = True
     return out
+
+
+def _runs(mask):
+    """[(start, stop)] of the runs of True in a (N,) bool array."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]))
+
+
+def heading_of(q):
+    """Heading (rad) of body-to-world quaternions (..., 4): the angle of ``h`` in
+    ``q = Rz(h) * s``, ``s`` the smallest rotation taking the body's up (its view of
+    the world z axis) to world z. Undefined only upside down."""
+    return _twist_swing(q)[0]
+
+
+def _twist_swing(q):
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # up in body: R(q)^T e_z
+    ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    # s: rotation about (uy, -ux, 0) / |.| by acos(uz): half-angle form
+    c = np.sqrt(np.maximum(0.5 * (1 + uz), 1e-300))
+    s = np.stack([uy / (2 * c), -ux / (2 * c), np.zeros_like(c), c], -1)
+    sc = s * np.array([-1.0, -1.0, -1.0, 1.0])
+    tw = quat.multiply(q, sc)
+    return 2 * np.arctan2(tw[..., 2], tw[..., 3]), s
+
+
+def hold_heading(q, stretch):
+    """Smoothed orientations with the heading held across each frozen-gyro stretch.
+
+    While the gyro is frozen nothing observes the rotation about the vertical; the
+    tilt corrections of the accelerometer, each about a horizontal axis, add up to a
+    heading change of their own along the way (tens of degrees over a few seconds of
+    motion on ESE 650). The estimate that assumes nothing is no heading change: in each
+    stretch the orientation keeps its (smoothed) tilt and the heading of the sample
+    before the stretch, and everything after the stretch is turned about the world
+    vertical by the heading change the stretch had accumulated (a 6-D filter's
+    heading is defined up to such a rotation). ``q`` (N, 4), ``stretch`` (N,) bool.
+    """
+    q = np.array(q, dtype=float)
+    for a, b in _runs(np.asarray(stretch, dtype=bool)):
+        if a == 0 or b >= q.shape[0]:
+            continue
+        h0 = heading_of(q[a - 1])
+        h1 = heading_of(q[b])
+        turn = np.array([0.0, 0.0, np.sin(0.5 * (h0 - h1)), np.cos(0.5 * (h0 - h1))])
+        q[b:] = quat.multiply(turn, q[b:])
+        _, s = _twist_swing(q[a:b])
+        rz = np.array([0.0, 0.0, np.sin(0.5 * h0), np.cos(0.5 * h0)])
+        q[a:b] = quat.normalize(quat.multiply(rz, s))
+    return q
 
 
 @njit(cache=True)

@@ -421,15 +421,20 @@ def _smoothed(dts, gyro, accel, f, implementation):
 
     run(np.zeros(n, dtype=np.bool_))
     causal = fq.copy()
+    stretch = None
     if np.any(flags & K.F_FROZEN):
-        # offline the frozen stretches are known from their first sample: run again
-        run(S.frozen_stretches(flags))
+        # offline the frozen stretches are known from their first sample to their
+        # last: run again
+        stretch = S.frozen_stretches(flags, gyro, 2.0 * f.params.frozen_gyro_std)
+        run(stretch)
     if implementation == 'numba':
         sq, sb, sP = np.empty_like(fq), np.empty_like(fb), np.empty_like(fP)
         S.backward(dts, gyro, f._prm, fq, fb, fP, flags, sq, sb, sP)
     else:
         from .smoother_reference import backward_reference
         sq, sb, sP = backward_reference(dts, gyro, f._prm, fq, fb, fP, flags)
+    if stretch is not None:
+        sq = S.hold_heading(sq, stretch)
     return sq, sP[:, :3, :3], sb[-1].copy(), causal
 
 
