@@ -81,13 +81,16 @@ def _runs(mask):
 
 
 def heading_of(q):
-    """Heading (rad) of body-to-world quaternions (..., 4): the angle of ``h`` in
-    ``q = Rz(h) * s``, ``s`` the smallest rotation taking the body's up (its view of
-    the world z axis) to world z. Undefined only upside down."""
+    """Heading (rad) of body-to-world quaternions (..., 4).
+
+    The angle of ``h`` in ``q = Rz(h) * s``, ``s`` the smallest rotation taking the
+    body's up (its view of the world z axis) to world z. Undefined only upside down.
+    """
     return _twist_swing(q)[0]
 
 
 def _twist_swing(q):
+    """(heading (...,), swing (..., 4)) of quaternions (..., 4), see :func:`heading_of`."""
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     # up in body: R(q)^T e_z
     ux, uy, uz = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
