@@ -59,14 +59,19 @@ def test_smoothing_is_more_accurate_than_the_causal_filter(synth):
     ef, es = orientation_errors(fq, d['q']), orientation_errors(sq, d['q'])
     assert es.inclination < 0.9 * ef.inclination, (ef, es)
     assert es.total < ef.total, (ef, es)
-    # the last sample has no future: smoothed = filtered there
-    np.testing.assert_allclose(sq[-1], fq[-1], atol=1e-12)
+    # the last sample has no future: the smoother's forward pass is its estimate there,
+    # which differs from the causal filter's only through the accel low-pass (two-sided:
+    # one-sided at the last sample, half of it the raw accel)
+    end = orientation_errors(sq[-1:], fq[-1:])
+    assert end.inclination < 2.0 and end.heading < 0.5, end
     # the smoothed covariance is no larger than the filtered one
     _, cf = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True)
     _, cs = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True,
                                  smooth=True)
     tr_f, tr_s = np.trace(cf, axis1=1, axis2=2), np.trace(cs, axis1=1, axis2=2)
-    assert np.all(tr_s <= tr_f * (1 + 1e-9))
+    # (the smoother's forward pass weighs its accel by its own low-pass's deviation
+    # from g, so near the end, where nothing follows, it may be a hair above the causal)
+    assert np.all(tr_s <= tr_f * 1.01)
     # roll and pitch (world x, y) are where the future accel helps: half the variance
     tilt_f, tilt_s = cf[:, 0, 0] + cf[:, 1, 1], cs[:, 0, 0] + cs[:, 1, 1]
     assert np.median(tilt_s / tilt_f) < 0.7
@@ -179,3 +184,32 @@ def test_heading_is_held_across_a_frozen_stretch_and_tilt_kept():
     np.testing.assert_allclose(turn, np.tile(turn[0], (n - 30, 1)), atol=1e-12)
     np.testing.assert_allclose(turn[:, :2], 0.0, atol=1e-12)
     assert abs(heading_of(q[30]) - heading_of(q[19])) > 1e-3   # the test moved something
+
+
+def test_strapdown_lowpass_compiled_equals_reference_and_removes_oscillation():
+    from orientrack_ros.core import quaternion as quat
+    from orientrack_ros.core._smoother import strapdown_lowpass
+    from orientrack_ros.core.smoother_reference import strapdown_lowpass_reference
+    n, dt = 2000, 0.01
+    t = np.arange(n) * dt
+    dts = np.diff(t, prepend=t[0])
+    dts[500] = 0.0                                    # a skipped (duplicate) stamp
+    gyro = np.stack([0.3 * np.sin(0.7 * t), 0.2 * np.cos(0.4 * t), 0.5 + 0 * t], 1)
+    q = quat.integrate_gyro(t, gyro)
+    up = quat.rotate_inverse(q, np.array([0.0, 0.0, 9.81]))
+    shake = 2.0 * np.sin(2 * np.pi * 3.0 * t)[:, None] * np.array([1.0, -0.5, 0.3])
+    accel = up + shake
+    breaks = np.zeros(n, bool)
+    breaks[1200:1300] = True
+    out = np.empty((n, 3))
+    strapdown_lowpass(dts, gyro, accel, np.zeros(3), 1.0, breaks, out)
+    ref = strapdown_lowpass_reference(dts, gyro, accel, np.zeros(3), 1.0, breaks)
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+    np.testing.assert_array_equal(out[breaks], accel[breaks])
+    # away from the ends and the break the shaking is gone and gravity is not delayed
+    sel = np.r_[300:1100, 1500:1700]
+    err = np.degrees(np.arccos(np.clip(np.sum(out[sel] * up[sel], 1) / (
+        np.linalg.norm(out[sel], axis=1) * 9.81), -1, 1)))
+    raw = np.degrees(np.arccos(np.clip(np.sum(accel[sel] * up[sel], 1) / (
+        np.linalg.norm(accel[sel], axis=1) * 9.81), -1, 1)))
+    assert err.max() < 1.0 and raw.max() > 8.0, (err.max(), raw.max())

@@ -72,7 +72,9 @@ A_RING = 19       # FROZEN_WINDOW x 6: recent gyro and accel
 FROZEN_WINDOW = 10
 A_ACC_T = A_RING + FROZEN_WINDOW * 6   # s of accel averaged in the low-pass so far
 A_FORCE_FROZEN = A_ACC_T + 1   # set by the offline smoother: judge this sample frozen
-N_AUX = A_FORCE_FROZEN + 1
+A_ZM = A_FORCE_FROZEN + 1      # 3: set by the offline smoother: the low-passed accel to use
+A_ZM_SET = A_ZM + 3            # 1 while A_ZM replaces the causal low-pass's output
+N_AUX = A_ZM_SET + 1
 
 # flags returned by ukf_step (bit mask)
 F_ACCEL_USED = 1
@@ -260,7 +262,9 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     that goes nowhere average out, so the low-pass removes them without delaying the
     gravity direction (the idea of VQF, Laidig & Seel 2023). It starts as a running
     mean (as VQF's does) and becomes exponential after ``accel_tau``. A frozen gyro
-    restarts it.
+    restarts it. Offline (``aux[A_ZM_SET]`` set) the output is ``aux[A_ZM:A_ZM + 3]``,
+    the two-sided low-pass of :func:`._smoother.strapdown_lowpass`, the causal state
+    still advancing.
     """
     qg = aux[A_QGYR:A_QGYR + 4]
     if aux[A_ACC_INIT] == 0.0:
@@ -303,6 +307,8 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     out[0] = lp[0] + w * tx + (y * tz - z * ty)
     out[1] = lp[1] + w * ty + (z * tx - x * tz)
     out[2] = lp[2] + w * tz + (x * ty - y * tx)
+    if aux[A_ZM_SET] != 0.0:
+        out[0], out[1], out[2] = aux[A_ZM], aux[A_ZM + 1], aux[A_ZM + 2]
 
 
 @njit(cache=True)

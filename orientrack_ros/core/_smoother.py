@@ -129,19 +129,104 @@ def hold_heading(q, stretch):
 
 
 @njit(cache=True)
-def forward(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, force_frozen, out_q, out_b,
-            out_P, out_flags):
+def strapdown_lowpass(dts, gyro, accel, bias, tau, breaks, out):
+    """Two-sided low-pass of the accelerometer in a frame that turns with the gyro.
+
+    The offline counterpart of :func:`._kernel.lowpass_accel`: the accel of every
+    sample is taken into the gyro-strapdown frame (bias ``bias`` (3,) removed), low-passed
+    there forward and backward in time (each a running mean for the first ``tau`` s,
+    then exponential with time constant ``tau``), the two averaged and taken back into
+    the sample's body axes. Gravity is constant in that frame; the linear accelerations
+    of a body that goes nowhere average out on both sides of each sample, so the result
+    neither lags nor leads the gravity direction (the causal low-pass sees only the past,
+    over which the gyro's errors build up). ``breaks`` (N,) bool: samples whose gyro is not
+    to be trusted (frozen stretches): their raw accel is used and the frame restarts on
+    either side. Writes (N, 3) m/s^2 into ``out``.
+    """
+    n = dts.shape[0]
+    qg = np.empty((n, 4))
+    lp = np.empty((n, 3))
+    a = np.empty(3)
+    dq = np.empty(4)
+    tmp = np.empty(4)
+    cur = np.array([0.0, 0.0, 0.0, 1.0])
+    for k in range(n):
+        if k > 0 and not breaks[k] and not breaks[k - 1] and dts[k] > 0.0:
+            K.qexp((gyro[k, 0] - bias[0]) * dts[k], (gyro[k, 1] - bias[1]) * dts[k],
+                   (gyro[k, 2] - bias[2]) * dts[k], dq)
+            K.qmul(cur, dq, tmp)
+            cur[:] = tmp
+            K.qnormalize(cur)
+        elif breaks[k]:
+            cur[0], cur[1], cur[2], cur[3] = 0.0, 0.0, 0.0, 1.0
+        qg[k] = cur
+        _rotate(cur, accel[k], lp[k])
+    for k in range(n):
+        out[k] = 0.0
+    for sgn in (1, -1):
+        acc_t = 0.0
+        start = True
+        for i in range(n):
+            k = i if sgn == 1 else n - 1 - i
+            if breaks[k]:
+                start = True
+                continue
+            if start:
+                a[:] = lp[k]
+                acc_t = 0.0
+                start = False
+            else:
+                step = dts[k] if sgn == 1 else dts[k + 1]
+                acc_t += step
+                alpha = step / (min(tau, acc_t) + step) if step > 0.0 else 0.0
+                for j in range(3):
+                    a[j] += alpha * (lp[k, j] - a[j])
+            for j in range(3):
+                out[k, j] += 0.5 * a[j]
+    inv = np.empty(4)
+    for k in range(n):
+        if breaks[k]:
+            out[k] = accel[k]
+            continue
+        inv[0], inv[1], inv[2], inv[3] = -qg[k, 0], -qg[k, 1], -qg[k, 2], qg[k, 3]
+        a[:] = out[k]
+        _rotate(inv, a, out[k])
+
+
+@njit(cache=True)
+def _rotate(q, v, out):
+    """Rotate v by the unit quaternion q (x, y, z, w): out = R(q) v."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    tx = 2.0 * (y * v[2] - z * v[1])
+    ty = 2.0 * (z * v[0] - x * v[2])
+    tz = 2.0 * (x * v[1] - y * v[0])
+    out[0] = v[0] + w * tx + (y * tz - z * ty)
+    out[1] = v[1] + w * ty + (z * tx - x * tz)
+    out[2] = v[2] + w * tz + (x * ty - y * tx)
+
+
+@njit(cache=True)
+def forward(dts, gyro, accel, q, b, P, prm, aux, estimate_bias, force_frozen, zm, out_q,
+            out_b, out_P, out_flags):
     """Run the filter; store q (N, 4), bias (N, 3), full P (N, n, n) and flags (N,).
 
     ``force_frozen`` (N,) bool: samples to treat as frozen-gyro whatever the detector
     says (:func:`frozen_stretches` of a first pass; all False: the causal filter).
+    ``zm`` (N, 3): the low-passed accel the update uses in place of the causal
+    low-pass (:func:`strapdown_lowpass`), or (0, 3): the causal filter's own.
     """
+    override = zm.shape[0] == dts.shape[0]
     for k in range(dts.shape[0]):
         if dts[k] > 0.0:
             aux[K.A_FORCE_FROZEN] = 1.0 if force_frozen[k] else 0.0
+            if override:
+                aux[K.A_ZM_SET] = 1.0
+                for i in range(3):
+                    aux[K.A_ZM + i] = zm[k, i]
             out_flags[k] = K.ukf_step(q, b, P, gyro[k], accel[k], dts[k], prm, aux,
                                       estimate_bias)
             aux[K.A_FORCE_FROZEN] = 0.0
+            aux[K.A_ZM_SET] = 0.0
         else:
             out_flags[k] = 0
         out_q[k] = q

@@ -67,3 +67,35 @@ def backward_reference(dts, gyro, prm, fq, fb, fP, flags):
         Ps = fP[k - 1] + G @ (sP[k] - Pp) @ G.T
         sP[k - 1] = 0.5 * (Ps + Ps.T)
     return sq, sb, sP
+
+
+def strapdown_lowpass_reference(dts, gyro, accel, bias, tau, breaks):
+    """Return the (N, 3) two-sided strapdown low-pass of :func:`._smoother.strapdown_lowpass`."""
+    n = dts.shape[0]
+    qg = np.empty((n, 4))
+    cur = np.array([0.0, 0.0, 0.0, 1.0])
+    for k in range(n):
+        if k > 0 and not breaks[k] and not breaks[k - 1] and dts[k] > 0:
+            cur = quat.normalize(quat.multiply(cur, quat.from_rotvec((gyro[k] - bias) * dts[k])))
+        elif breaks[k]:
+            cur = np.array([0.0, 0.0, 0.0, 1.0])
+        qg[k] = cur
+    lp = quat.rotate(qg, accel)
+    out = np.zeros((n, 3))
+    for order in (range(n), range(n - 1, -1, -1)):
+        a, acc_t, prev = None, 0.0, None
+        for k in order:
+            if breaks[k]:
+                a = None
+                continue
+            if a is None:
+                a, acc_t = lp[k].copy(), 0.0
+            else:
+                step = dts[k] if k > prev else dts[prev]
+                acc_t += step
+                a = a + (step / (min(tau, acc_t) + step) if step > 0 else 0.0) * (lp[k] - a)
+            prev = k
+            out[k] += 0.5 * a
+    out = quat.rotate(quat.conjugate(qg), out)
+    out[breaks] = accel[breaks]
+    return out

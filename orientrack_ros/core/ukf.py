@@ -370,7 +370,7 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
         f.initialise(init)
         dts = np.diff(t, prepend=t[0])
         if smooth:
-            out_q, out_p, bias, _ = _smoothed(dts, gyro, accel, f, implementation)
+            out_q, out_p, bias = _smoothed(dts, gyro, accel, f, implementation)
         elif implementation == 'numba':
             K.run_batch(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, prm.estimate_bias,
                         out_q, out_p, flags)
@@ -396,31 +396,43 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
 def _smoothed(dts, gyro, accel, f, implementation):
     """Forward filter from the state of ``f``, then the backward RTS pass.
 
+    The forward pass is the causal filter but for its accelerometer measurement: the
+    two-sided strapdown low-pass (:func:`._smoother.strapdown_lowpass`, same
+    ``accel_tau``, the initial bias) in place of the causal one. When it finds frozen-gyro
+    stretches it runs again with them known from their first sample to their last
+    (the low-pass restarting around them); the heading is then held across each
+    (:func:`._smoother.hold_heading`).
+
     :returns: smoothed (N, 4) orientations, (N, 3, 3) body-frame orientation
-        covariances, the (3,) bias at the last sample and the causal filter's (N, 4)
-        orientations.
+        covariances and the (3,) bias at the last sample.
     """
     from . import _smoother as S
     n, m = dts.shape[0], f.P.shape[0]
     fq, fb, fP = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, m, m))
     flags = np.zeros(n, dtype=np.int64)
     start = (f.q.copy(), f.b.copy(), f.P.copy(), f.aux.copy())
+    zm = np.empty((n, 3))
 
     def run(force):
         f.q[:], f.b[:], f.P[:], f.aux[:] = start
         if implementation == 'numba':
+            S.strapdown_lowpass(dts, gyro, accel, start[1], f.params.accel_tau, force, zm)
             S.forward(dts, gyro, accel, f.q, f.b, f.P, f._prm, f.aux, f.params.estimate_bias,
-                      force, fq, fb, fP, flags)
+                      force, zm, fq, fb, fP, flags)
             return
+        from .smoother_reference import strapdown_lowpass_reference
+        zm[:] = strapdown_lowpass_reference(dts, gyro, accel, start[1], f.params.accel_tau,
+                                            force)
         for k in range(n):
             if dts[k] > 0:
                 f.aux[K.A_FORCE_FROZEN] = 1.0 if force[k] else 0.0
+                f.aux[K.A_ZM_SET] = 1.0
+                f.aux[K.A_ZM:K.A_ZM + 3] = zm[k]
                 flags[k] = f.step(dts[k], gyro[k], accel[k])
-                f.aux[K.A_FORCE_FROZEN] = 0.0
+                f.aux[K.A_FORCE_FROZEN] = f.aux[K.A_ZM_SET] = 0.0
             fq[k], fb[k], fP[k] = f.q, f.b, f.P
 
     run(np.zeros(n, dtype=np.bool_))
-    causal = fq.copy()
     stretch = None
     if np.any(flags & K.F_FROZEN):
         # offline the frozen stretches are known from their first sample to their
@@ -435,20 +447,14 @@ def _smoothed(dts, gyro, accel, f, implementation):
         sq, sb, sP = backward_reference(dts, gyro, f._prm, fq, fb, fP, flags)
     if stretch is not None:
         sq = S.hold_heading(sq, stretch)
-    return sq, sP[:, :3, :3], sb[-1].copy(), causal
+    return sq, sP[:, :3, :3], sb[-1].copy()
 
 
 def filter_and_smooth(t, gyro, accel, **params):
-    """Causal and smoothed orientations (both (N, 4)) of one recording, one forward pass.
+    """Causal and smoothed orientations (both (N, 4)) of one recording.
 
     Same inputs as :func:`estimate_orientation`; for benchmarks and evaluations that
     compare the two.
     """
-    prm = UKFParams.from_kwargs(**params)
-    t, gyro, accel = check_imu_arrays(t, gyro, accel)
-    if t.shape[0] == 0:
-        return np.empty((0, 4)), np.empty((0, 4))
-    f = OrientationUKF(prm)
-    f.initialise(initial_state(t, gyro, accel, prm))
-    sq, _, _, fq = _smoothed(np.diff(t, prepend=t[0]), gyro, accel, f, 'numba')
-    return fq, sq
+    return (estimate_orientation(t, gyro, accel, **params),
+            estimate_orientation(t, gyro, accel, smooth=True, **params))
