@@ -4,8 +4,12 @@ The fast path of ``estimate_orientation(..., smooth=True)``; the numpy implement
 :mod:`orientrack_ros.core.smoother_reference` computes the same numbers and the tests
 hold the two to each other.
 
-Forward: :func:`forward` runs :func:`._kernel.ukf_step` (the causal filter, unchanged)
-over the recording and keeps every filtered state ``q_k, b_k, P_k`` and the flag bits.
+Forward: :func:`forward` runs :func:`._kernel.ukf_step` (the causal filter) over the
+recording and keeps every filtered state ``q_k, b_k, P_k`` and the flag bits. Its
+accelerometer measurement is the two-sided strapdown low-pass of
+:func:`strapdown_lowpass` instead of the causal one (the kernel's ``A_ZM`` override).
+After the backward pass :func:`hold_heading` holds the heading across frozen-gyro
+stretches.
 
 Backward (:func:`backward`), from the last sample to the first: the prediction of step
 ``k`` is computed again from the stored filtered state ``k-1`` exactly as the filter
