@@ -347,11 +347,12 @@ def estimate_orientation(t, gyro, accel, return_covariance=False, implementation
         the world axes.
     :param implementation: ``'numba'`` or ``'numpy'`` (reference).
     :param return_bias: also return the final (3,) gyro bias estimate.
-    :param smooth: offline: after the causal filter, an unscented Rauch-Tung-Striebel
-        pass backward over the recording (:mod:`._smoother`), so every estimate uses
-        the samples after it too. Covariances are then the smoothed ones. Same
-        parameters as the causal filter (cross-validation found no better set for the
-        smoother: ``benchmarks/accuracy.py``).
+    :param smooth: offline: the filter forward (its accelerometer low-passed on both
+        sides of each sample), then an unscented Rauch-Tung-Striebel pass backward over
+        the recording (:mod:`._smoother`), so every estimate uses the samples after it
+        too; the heading held across frozen-gyro stretches. Covariances are then the
+        smoothed ones. Same parameters as the causal filter (the cross-validation of
+        ``benchmarks/accuracy.py`` chooses the defaults for the smoother too).
     :param params: any field of :class:`UKFParams`.
     :returns: (N, 4) body-to-world unit quaternions (x, y, z, w); with
         ``return_covariance`` a tuple ``(q, cov)``; with ``return_bias`` the bias last.
