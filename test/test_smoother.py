@@ -133,7 +133,9 @@ def _inclination(out, label):
 
 def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
     bag = tmp_path / 'synth'
-    r = _cli('synth', '-o', bag, '--duration', 20, '--camera-rate', 1)
+    # the built-in default recording (40 s): on its first 20 s the smoother's tilt gain
+    # (0.163 -> 0.158 deg) is below the table's rounding; over the whole 0.16 -> 0.09
+    r = _cli('synth', '-o', bag, '--camera-rate', 1)
     assert r.returncode == 0, r.stderr
     causal = _cli('evaluate', bag, '--run', '--out', tmp_path / 'run')
     smooth = _cli('evaluate', bag, '--smooth', '--out', tmp_path / 'smooth')
