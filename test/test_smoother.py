@@ -59,14 +59,19 @@ def test_smoothing_is_more_accurate_than_the_causal_filter(synth):
     ef, es = orientation_errors(fq, d['q']), orientation_errors(sq, d['q'])
     assert es.inclination < 0.9 * ef.inclination, (ef, es)
     assert es.total < ef.total, (ef, es)
-    # the last sample has no future: smoothed = filtered there
-    np.testing.assert_allclose(sq[-1], fq[-1], atol=1e-12)
+    # the last sample has no future: the smoother's forward pass is its estimate there,
+    # which differs from the causal filter's only through the accel low-pass (two-sided:
+    # one-sided at the last sample, half of it the raw accel)
+    end = orientation_errors(sq[-1:], fq[-1:])
+    assert end.inclination < 2.0 and end.heading < 0.5, end
     # the smoothed covariance is no larger than the filtered one
     _, cf = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True)
     _, cs = estimate_orientation(d['t'], d['gyro'], d['accel'], return_covariance=True,
                                  smooth=True)
     tr_f, tr_s = np.trace(cf, axis1=1, axis2=2), np.trace(cs, axis1=1, axis2=2)
-    assert np.all(tr_s <= tr_f * (1 + 1e-9))
+    # (the smoother's forward pass weighs its accel by its own low-pass's deviation
+    # from g, so near the end, where nothing follows, it may be a hair above the causal)
+    assert np.all(tr_s <= tr_f * 1.01)
     # roll and pitch (world x, y) are where the future accel helps: half the variance
     tilt_f, tilt_s = cf[:, 0, 0] + cf[:, 1, 1], cs[:, 0, 0] + cs[:, 1, 1]
     assert np.median(tilt_s / tilt_f) < 0.7
@@ -128,7 +133,9 @@ def _inclination(out, label):
 
 def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
     bag = tmp_path / 'synth'
-    r = _cli('synth', '-o', bag, '--duration', 20, '--camera-rate', 1)
+    # the built-in default recording (40 s): on its first 20 s the smoother's tilt gain
+    # (0.163 -> 0.158 deg) is below the table's rounding; over the whole 0.16 -> 0.09
+    r = _cli('synth', '-o', bag, '--camera-rate', 1)
     assert r.returncode == 0, r.stderr
     causal = _cli('evaluate', bag, '--run', '--out', tmp_path / 'run')
     smooth = _cli('evaluate', bag, '--smooth', '--out', tmp_path / 'smooth')
@@ -140,3 +147,71 @@ def test_cli_evaluate_smooth_scores_the_smoother(tmp_path):
     assert (tmp_path / 'smooth' / 'orientation.png').stat().st_size > 10000
     bad = _cli('evaluate', bag, '--smooth', '--estimate', bag, '--out', tmp_path / 'bad')
     assert bad.returncode == 2 and '--smooth' in bad.stderr
+
+
+def test_frozen_stretch_grows_over_stuck_neighbours_only():
+    from orientrack_ros.core import _kernel as K
+    from orientrack_ros.core._smoother import frozen_stretches
+    n = 60
+    flags = np.zeros(n, np.int64)
+    flags[30:35] = K.F_FROZEN          # flagged once the window is full: 21..34 frozen
+    gyro = np.random.default_rng(1).normal(0, 0.5, (n, 3))
+    gyro[15:40] = [0.2, 0.15, 0.14]    # the stuck output, a little longer both ways
+    gyro[38] += [0.01, 0.0, -0.01]     # within one count of it: still stuck
+    plain = frozen_stretches(flags)
+    assert np.array_equal(np.nonzero(plain)[0], np.arange(21, 35))
+    grown = frozen_stretches(flags, gyro, 0.024)
+    assert np.array_equal(np.nonzero(grown)[0], np.arange(15, 40))
+
+
+def test_heading_is_held_across_a_frozen_stretch_and_tilt_kept():
+    from orientrack_ros.core import quaternion as quat
+    from orientrack_ros.core._smoother import heading_of, hold_heading
+    rng = np.random.default_rng(4)
+    n = 50
+    q = quat.normalize(quat.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)))
+    stretch = np.zeros(n, bool)
+    stretch[20:30] = True
+    h = hold_heading(q, stretch)
+    np.testing.assert_allclose(h[:20], q[:20])
+    up = np.array([0.0, 0.0, 1.0])
+    # tilt (the body's view of the vertical) unchanged everywhere
+    np.testing.assert_allclose(quat.rotate_inverse(h, up), quat.rotate_inverse(q, up),
+                               atol=1e-12)
+    # no heading change from the sample before the stretch to the one after
+    np.testing.assert_allclose(heading_of(h[20:31]), heading_of(h[19]), atol=1e-12)
+    # after the stretch: the estimate turned about the vertical as one piece
+    turn = quat.multiply(h[30:], quat.conjugate(q[30:]))
+    turn *= np.sign(turn[:, 3:])
+    np.testing.assert_allclose(turn, np.tile(turn[0], (n - 30, 1)), atol=1e-12)
+    np.testing.assert_allclose(turn[:, :2], 0.0, atol=1e-12)
+    assert abs(heading_of(q[30]) - heading_of(q[19])) > 1e-3   # the test moved something
+
+
+def test_strapdown_lowpass_compiled_equals_reference_and_removes_oscillation():
+    from orientrack_ros.core import quaternion as quat
+    from orientrack_ros.core._smoother import strapdown_lowpass
+    from orientrack_ros.core.smoother_reference import strapdown_lowpass_reference
+    n, dt = 2000, 0.01
+    t = np.arange(n) * dt
+    dts = np.diff(t, prepend=t[0])
+    dts[500] = 0.0                                    # a skipped (duplicate) stamp
+    gyro = np.stack([0.3 * np.sin(0.7 * t), 0.2 * np.cos(0.4 * t), 0.5 + 0 * t], 1)
+    q = quat.integrate_gyro(t, gyro)
+    up = quat.rotate_inverse(q, np.array([0.0, 0.0, 9.81]))
+    shake = 2.0 * np.sin(2 * np.pi * 3.0 * t)[:, None] * np.array([1.0, -0.5, 0.3])
+    accel = up + shake
+    breaks = np.zeros(n, bool)
+    breaks[1200:1300] = True
+    out = np.empty((n, 3))
+    strapdown_lowpass(dts, gyro, accel, np.zeros(3), 1.0, breaks, out)
+    ref = strapdown_lowpass_reference(dts, gyro, accel, np.zeros(3), 1.0, breaks)
+    np.testing.assert_allclose(out, ref, atol=1e-12)
+    np.testing.assert_array_equal(out[breaks], accel[breaks])
+    # away from the ends and the break the shaking is gone and gravity is not delayed
+    sel = np.r_[300:1100, 1500:1700]
+    err = np.degrees(np.arccos(np.clip(np.sum(out[sel] * up[sel], 1) / (
+        np.linalg.norm(out[sel], axis=1) * 9.81), -1, 1)))
+    raw = np.degrees(np.arccos(np.clip(np.sum(accel[sel] * up[sel], 1) / (
+        np.linalg.norm(accel[sel], axis=1) * 9.81), -1, 1)))
+    assert err.max() < 1.0 and raw.max() > 8.0, (err.max(), raw.max())
