@@ -58,9 +58,16 @@ def test_orientation_over_dds_matches_truth(graph):
     g = graph
     d = imu_samples(SynthConfig(duration=12.0, imu_rate=200.0, seed=1))
     t = d['t'] + 1000.0
-    send(g, t, d['gyro'], d['accel'])
+    # at the recording's own rate: the outputs' writers keep 100 (0.5 s), and a test
+    # process that must also publish 3x faster than that fell behind under load (CI,
+    # load 9: 3 of 2199 outputs overwritten before this reader took them)
+    send(g, t, d['gyro'], d['accel'], pace=0.005)
     n_init = int(np.sum(t - t[0] < 1.0)) + 1
     expected = len(t) - n_init
+    # every sample entered the filter and every one after the init window was published
+    assert g['peer'].wait_for(lambda: diag(g).get('published') == str(expected), 10), \
+        (diag(g), expected)
+    assert diag(g)['received'] == str(len(t)), diag(g)
     assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
     # same stamps as the input, in order, frame ids as documented
     stamps = np.array([stamp_of(m) for m in g['q']])
