@@ -67,7 +67,7 @@ setup(
          + glob.glob('config/multihost/*.xml')),
         ('share/' + PACKAGE + '/launch', glob.glob('launch/*.launch.py')),
     ],
-    package_data={PACKAGE: ['py.typed', 'data/*.json']},
+    package_data={PACKAGE: ['py.typed', 'data/*.json', 'data/*.xml']},
     cmdclass={'build_py': build_py_with_kernels},
     install_requires=['setuptools'],
     zip_safe=True,

@@ -223,3 +223,28 @@ print(seen, bad)
     assert r.returncode == 0, r.stderr
     seen, bad = r.stdout.strip().splitlines()[-1].split(' ', 1)
     assert int(seen) >= 5 and bad == '[]', r.stdout
+
+
+def test_nodes_load_the_discovery_profile_only_when_the_user_has_none(tmp_path, monkeypatch):
+    import xml.etree.ElementTree as ET
+
+    from orientrack_ros.nodes.common import FASTDDS_PROFILE, use_discovery_profile
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(FASTDDS_PROFILE).getroot()
+    period = root.find('.//f:discovery_config/f:leaseAnnouncement', ns)
+    assert float(period.find('f:sec', ns).text) + \
+        float(period.find('f:nanosec', ns).text) * 1e-9 == 0.5
+    assert root.find('f:participant', ns).get('is_default_profile') == 'true'
+    monkeypatch.chdir(tmp_path)
+    env = {}
+    assert use_discovery_profile(env) and env['FASTRTPS_DEFAULT_PROFILES_FILE'] == \
+        FASTDDS_PROFILE
+    for theirs in ({'FASTRTPS_DEFAULT_PROFILES_FILE': '/theirs.xml'},
+                   {'FASTDDS_DEFAULT_PROFILES_FILE': '/theirs.xml'},
+                   {'RMW_IMPLEMENTATION': 'rmw_cyclonedds_cpp'},
+                   {'ORIENTRACK_FASTDDS_PROFILE': '0'}):
+        env = dict(theirs)
+        assert not use_discovery_profile(env) and env == theirs
+    (tmp_path / 'DEFAULT_FASTRTPS_PROFILES.xml').write_text('<profiles/>')
+    env = {}
+    assert not use_discovery_profile(env) and env == {}

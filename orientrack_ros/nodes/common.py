@@ -101,12 +101,38 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
+FASTDDS_PROFILE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                               'data', 'fastdds_discovery.xml')
+
+
+def use_discovery_profile(environ=None):
+    """Point Fast DDS at our participant profile (0.5 s announcements) unless one is set.
+
+    Call before ``rclpy.init``. Does nothing under another RMW, when the user has a Fast
+    DDS profile of their own (the two environment variables or the file Fast DDS loads
+    from the working directory), or with ``ORIENTRACK_FASTDDS_PROFILE=0``. Returns
+    whether it set the profile.
+    """
+    env = os.environ if environ is None else environ
+    rmw = env.get('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp') or 'rmw_fastrtps_cpp'
+    if (env.get('ORIENTRACK_FASTDDS_PROFILE', '1') == '0'
+            or not rmw.startswith('rmw_fastrtps')
+            or env.get('FASTRTPS_DEFAULT_PROFILES_FILE')
+            or env.get('FASTDDS_DEFAULT_PROFILES_FILE')
+            or os.path.exists('DEFAULT_FASTRTPS_PROFILES.xml')
+            or not os.path.isfile(FASTDDS_PROFILE)):
+        return False
+    env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
+    return True
+
+
 def run_node(node_cls, args=None):
     """Init rclpy, spin one node, shut down cleanly on SIGINT/SIGTERM; return exit code."""
     import rclpy
     from rclpy.exceptions import (InvalidParameterTypeException, ParameterException,
                                   ParameterUninitializedException)
     from rclpy.executors import ExternalShutdownException
+    use_discovery_profile()
     try:
         rclpy.init(args=args if args is not None else sys.argv)
     except Exception as e:  # RCLError for unparsable --ros-args: one line, no traceback

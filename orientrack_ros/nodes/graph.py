@@ -20,7 +20,7 @@ def main(args=None):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from .common import make_executor
+    from .common import make_executor, use_discovery_profile
 
     from .bag_replay import BagReplay
     from .mosaic_node import MosaicNode
@@ -35,6 +35,7 @@ def main(args=None):
                     help='seconds to keep the consumers running after the replay ends, so '
                     'they finish their queues and publish their last outputs (default 2)')
     a = ap.parse_args(own)
+    use_discovery_profile()
     rclpy.init(args=[argv[0]] + ros_args)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     sim = [Parameter('use_sim_time', value=True)] if a.sim_time else []
