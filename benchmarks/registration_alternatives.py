@@ -40,10 +40,10 @@ class Timed(R.Registrar):
         super().__init__(**kw)
         self.cpu = []
 
-    def _register(self, *a):
+    def register(self, *a, **kw):
         c0 = time.process_time()
         try:
-            return super()._register(*a)
+            return super().register(*a, **kw)
         finally:
             self.cpu.append(time.process_time() - c0)
 
@@ -51,27 +51,13 @@ class Timed(R.Registrar):
 class FeatureRegistrar(Timed):
     """Corners + pyramidal LK + RANSAC rotation on the same template."""
 
-    def _register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection):
-        c0 = time.process_time()
-        try:
-            return self._features(frame, cam, m0, acc, wsum, birth, max_idx, projection)
-        finally:
-            self.cpu.append(time.process_time() - c0)
-
-    def _features(self, frame, cam, m0, acc, wsum, birth, max_idx, projection):
-        self._grid(cam)
+    def _fit(self, imgs, tmpl, valid, m0):
         w0, h0 = self._size0
-        tmpl = np.empty((h0, w0), np.float32)
-        valid = np.empty((h0, w0), np.float32)
-        n_valid = R._render_canvas(acc, wsum, birth, int(max_idx), np.ascontiguousarray(m0.T),
-                                   self._xs, self._ys, projection == 'cylindrical', tmpl,
-                                   valid)
-        overlap = n_valid / float(w0 * h0)
+        overlap = np.count_nonzero(valid) / float(w0 * h0)
         if overlap < self.min_overlap:
             return R.RegistrationResult(False, 'little_overlap', overlap=overlap)
-        small = cv2.resize(frame, (w0, h0), interpolation=cv2.INTER_AREA)
-        grey = small.mean(axis=2).astype(np.uint8)
-        t8 = np.clip(tmpl, 0, 255).astype(np.uint8)
+        grey = np.clip(imgs[0] + 0.5, 0, 255).astype(np.uint8)
+        t8 = np.clip(np.where(valid, tmpl, 0.0), 0, 255).astype(np.uint8)
         mask = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8))
         pts = cv2.goodFeaturesToTrack(t8, 150, 0.01, 5, mask=mask)
         if pts is None or len(pts) < 12:

@@ -192,12 +192,25 @@ def psnr_ssim(pano, cov, reference, rotation=None):
     return float(psnr), ssim
 
 
-def world_alignment(q, gt):
-    """Constant world rotation (3x3) that best maps orientations q onto ground truth gt."""
+def world_alignment(q, gt, outlier_deg=3.0):
+    """Constant world rotation (3x3) that best maps orientations q onto ground truth gt.
+
+    The mean of the per-frame world offsets, then again over the frames within
+    ``outlier_deg`` of it plus three times their median distance: a few frames far off
+    (ground-truth glitches such as marker swaps, or frames painted at a wrong prior)
+    must not rotate the reference under every other frame. Scoring only.
+    """
     from .core.metrics import _mean_quat
     ok = np.all(np.isfinite(q), axis=1) & np.all(np.isfinite(gt), axis=1)
     d = quat.multiply(quat.normalize(gt[ok]), quat.conjugate(quat.normalize(q[ok])))
-    return quat.to_matrix(_mean_quat(d))
+    m = _mean_quat(d)
+    for _ in range(2):
+        dist = np.degrees(2 * np.arccos(np.clip(np.abs(d @ m), 0.0, 1.0)))
+        keep = dist <= outlier_deg + 3.0 * np.median(dist)
+        if keep.sum() < 2:
+            break
+        m = _mean_quat(d[keep])
+    return quat.to_matrix(m)
 
 
 def heading_aligned(q, gt):
@@ -245,7 +258,9 @@ def stitch_bag(path, output, orientation='imu', registration='rotation', blend=N
              f'coverage {100.0 * r.coverage.mean():.1f} % of the {width}x{height} canvas']
     if registration != 'off':
         refused = ', '.join(f'{k} {v}' for k, v in m.registrar.counts.items())
-        lines.append(f'registered {m.registered} frames (fallback to the prior: {refused}); '
+        lines.append(f'registered {m.registered} frames ({m.registrar.alternative} from the '
+                     f'last registered orientation; fallback to the prior: {refused}; '
+                     f'{m.held} held, painted only where the canvas was empty); '
                      f'final correction {np.degrees(np.linalg.norm(m.correction)):.2f} deg')
     lines.append(f'time per frame p50 {1e3 * np.median(r.paint_time):.1f} ms')
     if gt is not None and orientation != 'ground-truth':

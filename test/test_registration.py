@@ -88,16 +88,27 @@ def test_fallbacks_are_counted_by_reason_and_reset_clears_the_correction():
     for q in pan(6, step=0.6):          # 34 deg per frame: never old content in view
         m.add(VIEW.render(q), q, CAM)
     assert m.registrar.counts['little_overlap'] == 2 and m.registered == 0
-    # a wrong prior far outside the search range: refused, not applied
+    # a wrong prior far outside the search range: refused as a measurement of the IMU's
+    # prior; the frame is then registered from the last registered orientation (a gyro
+    # fault or a jump of the prior), and painted where its content belongs
     m = P.Mosaic(W, H, blend='feather', registration='rotation', register_age=3)
     qs = pan(8, step=0.005)
     for q in qs:
         m.add(VIEW.render(q), q, CAM)
-    before = m.correction.copy()
     m.add(VIEW.render(qs[-1]), quat.multiply(rot([0.0, 0.0, 0.6]), qs[-1]), CAM)
+    assert m.last_registration.ok and m.registrar.alternative == 1
+    assert deg_between(m.orientation, qs[-1]) < 0.05
+    # content that matches nothing on the canvas (noise): refused, not applied, and the
+    # frame is held: it paints only where nothing was painted, never over the canvas
+    before = m.correction.copy()
+    acc0, wsum0 = m.acc.copy(), m.wsum.copy()
+    noise = np.random.default_rng(1).integers(0, 256, (CAM.height, CAM.width, 3), np.uint8)
+    m.add(noise, qs[-1], CAM)
     assert not m.last_registration.ok
-    assert m.last_registration.reason in ('diverged', 'large_residual', 'low_texture')
-    assert np.allclose(m.correction, before)
+    assert m.last_registration.reason in ('diverged', 'large_residual')
+    assert np.allclose(m.correction, before) and m.held == 1
+    old = wsum0 > 0
+    assert np.array_equal(m.acc[old], acc0[old]) and np.array_equal(m.wsum[old], wsum0[old])
     m._correction = rot([0.01, 0.0, 0.0])
     m.reset_correction()
     assert np.all(m.correction == 0.0) and m.orientation is None

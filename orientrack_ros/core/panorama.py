@@ -238,8 +238,11 @@ def _bilinear(frame, px, py, k):
 
 @njit(cache=True, nogil=True, parallel=True)
 def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
-           acc, wsum, wta, best, wgt_edge, age, fidx, key):
+           acc, wsum, wta, best, wgt_edge, age, fidx, key, fill_only):
     """Inverse-map one frame into the canvas over rows x cols (the footprint).
+
+    ``fill_only``: paint only pixels nothing has painted yet (a frame whose
+    registration failed: it must not overwrite registered content).
 
     For each canvas pixel: world ray -> optical ray -> pixel; bilinear sample; weight =
     distance to the nearest frame border in pixels / wgt_edge (clipped to 1); centrality
@@ -255,6 +258,8 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
         se, ce = sin_el[r], cos_el[r]
         for ic in range(cols.shape[0]):
             c = cols[ic]
+            if fill_only and wsum[r, c] > 0.0:
+                continue
             px, py = _project(m, fx, fy, cx, cy, ce, se, cos_az[c], sin_az[c], w, h)
             if px < 0.0:
                 continue
@@ -346,6 +351,8 @@ class Mosaic:
         #: frame index that first painted each pixel
         self.birth = np.full((self.height, self.width), -1, np.int32)
         self.frames = 0
+        self.held = 0    #: frames that failed registration against content: fill-only
+        self._history = []   # (frame index, painted orientation, registered or unchecked)
         self.registrar.reset_counts()
         self.last_registration = None   #: RegistrationResult of the latest frame (or None)
         self.reset_correction()
@@ -425,39 +432,79 @@ class Mosaic:
                                   f'is {cam.width}x{cam.height}')
         q = quat.as_quat(q)
         first = self.recent_age if 0 < self.recent_age < self.register_age else self.register_age
+        held = False
+        painted_q = None
         if self.registration != 'off' and self.frames > first:
-            self._register(frame, q, cam)
-        q = quat.normalize(quat.multiply(self._correction, q))
+            painted_q, held = self._register(frame, q, cam)
+        if painted_q is None:
+            painted_q = quat.normalize(quat.multiply(self._correction, q))
+        q = painted_q
         rows, cols = self.footprint(q, cam)
         m = camera_matrix(q, self.extrinsic)
         edge = max(1.0, self.feather_edge * min(cam.width, cam.height))
-        key = self.mode == blending.SEAM and self._unkeyed_fraction >= self.key_fraction
+        key = (self.mode == blending.SEAM and not held
+               and self._unkeyed_fraction >= self.key_fraction)
         n, fresh = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx),
                           float(cam.cy), rows, cols, self._sin_el, self._cos_el, self._sin_az,
                           self._cos_az, self.mode, self.acc, self.wsum, self.wta, self.best,
-                          edge, self.age, self.frames, key)
-        if key:
+                          edge, self.age, self.frames, key, held)
+        if held:
+            self.held += 1
+        elif key:
             self.key_frames += 1
             self._unkeyed_fraction = 0.0
         elif n:
             self._unkeyed_fraction = fresh / n
         mark_birth(self.wsum, self.birth, rows, cols, self.frames)
+        self._history.append((self.frames, q, not held))
+        del self._history[:-2]
         self.orientation = q
         self.frames += 1
         return n
 
+    def _candidates(self, prior):
+        """Other priors to try when the IMU's disagrees with the canvas (a gyro fault, a
+        jump): the last registered orientation, and its constant-rate extrapolation."""
+        h = [x for x in self._history if x[2]]
+        out = []
+        if h and h[-1][0] == self.frames - 1:
+            last = h[-1][1]
+            if len(h) == 2 and h[0][0] == self.frames - 2:
+                step = quat.multiply(last, quat.conjugate(h[0][1]))
+                out.append(quat.normalize(quat.multiply(step, last)))
+            out.append(last)
+        return [c for c in out if quat.angle_between(c, prior) > 0.5 * self.registrar.max_angle]
+
     def _register(self, frame, q, cam):
-        """Register a frame against old enough canvas content; update the correction."""
+        """Register a frame against old enough canvas content; update the correction.
+
+        Returns (orientation to paint at or None for the corrected prior, held): a frame
+        whose registration failed where old content exists (``large_residual``,
+        ``diverged``: it disagrees with the canvas) is *held*: it paints only pixels
+        nothing painted yet, so a wrong prior cannot overwrite registered content.
+        """
         prior = quat.normalize(quat.multiply(self._correction, q))
-        res = self.registrar.register(frame, cam, camera_matrix(prior, self.extrinsic),
-                                      self.acc, self.wsum, self.birth,
-                                      self.frames - self.register_age, self.projection,
-                                      (self.frames - self.recent_age if self.recent_age > 0
-                                       else None))
+        recent = self.frames - self.recent_age if self.recent_age > 0 else None
+
+        def measure(p):
+            return self.registrar.register(frame, cam, camera_matrix(p, self.extrinsic),
+                                           self.acc, self.wsum, self.birth,
+                                           self.frames - self.register_age, self.projection,
+                                           recent, count=False)
+        res, used = measure(prior), prior
+        if not res.ok and res.reason in ('large_residual', 'diverged'):
+            for cand in self._candidates(prior):
+                r2 = measure(cand)
+                if r2.ok:
+                    res, used = r2, cand
+                    self.registrar.alternative += 1
+                    break
+        self.registrar.count(res)
         self.last_registration = res
-        if not res.ok:
-            return                     # no confident measurement: the correction holds
-        e = res.rotvec.copy()
+        if not res.ok:             # no confident measurement: the correction holds
+            return None, res.reason in ('large_residual', 'diverged')
+        measured = quat.normalize(quat.multiply(quat.from_rotvec(res.rotvec), used))
+        e = quat.to_rotvec(quat.multiply(measured, quat.conjugate(prior)))
         if self.registration == 'heading':
             e[:2] = 0.0
         step = self.correction_gain * e
@@ -466,6 +513,9 @@ class Mosaic:
             step *= self.max_correction_step / n
         self._correction = quat.normalize(quat.multiply(quat.from_rotvec(step),
                                                         self._correction))
+        if self.registration == 'rotation' and self.correction_gain >= 1.0:
+            return measured, False     # paint where the image content says
+        return None, False
 
     def coverage(self):
         """(H, W) bool: painted pixels."""

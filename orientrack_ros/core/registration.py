@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernel import njit, prange
+from ._kernel import njit
 
 REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual')
 
@@ -54,40 +54,44 @@ def mark_birth(wsum, birth, rows, cols, fidx):
                 birth[r, c] = fidx
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def _render_canvas(acc, wsum, birth, max_idx, mt, xs, ys, cyl, out, valid):
+NEVER = np.iinfo(np.int32).max   #: ``newest`` of a template pixel the canvas cannot give
+
+
+@njit(cache=True, nogil=True)
+def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
     """Grey canvas (feathered composite) seen along the rays of a pixel grid.
 
     ``xs``/``ys`` (S, h, w): normalised optical coordinates of S sub-samples per pixel;
-    ``mt`` maps optical rays to world rays. A pixel is valid when every bilinear
-    neighbour of every sub-sample is painted and born at ``max_idx`` or earlier.
+    ``mt`` maps optical rays to world rays. ``newest[i, j]``: the latest birth (frame
+    index) among the bilinear neighbours of every sub-sample, :data:`NEVER` where one is
+    unpainted or off the canvas; so one render serves every content age (a pixel is
+    usable against content born at ``max_idx`` or earlier when ``newest <= max_idx``).
+    Single-threaded: a few thousand rays, cheaper than waking a thread pool.
     """
     hc, wc = wsum.shape[0], wsum.shape[1]
     n_s, h, w = xs.shape[0], xs.shape[1], xs.shape[2]
-    two_pi = 2.0 * math.pi
-    n_valid = 0
-    for i in prange(h):
+    inv_2pi = 1.0 / (2.0 * math.pi)
+    inv_pi = 1.0 / math.pi
+    for i in range(h):
         for j in range(w):
             tot = 0.0
-            ok = 1.0
+            nb = -1
             for s in range(n_s):
                 x, y = xs[s, i, j], ys[s, i, j]
                 dx = mt[0, 0] * x + mt[0, 1] * y + mt[0, 2]
                 dy = mt[1, 0] * x + mt[1, 1] * y + mt[1, 2]
                 dz = mt[2, 0] * x + mt[2, 1] * y + mt[2, 2]
-                nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                az = math.atan2(dy, dx)
-                u = (0.5 - az / two_pi) * wc - 0.5
+                u = (0.5 - math.atan2(dy, dx) * inv_2pi) * wc - 0.5
+                hz = math.sqrt(dx * dx + dy * dy)
                 if cyl:
-                    hz = math.sqrt(dx * dx + dy * dy)
                     if hz < 1e-9:
-                        ok = 0.0
+                        nb = NEVER
                         break
-                    v = hc / 2.0 - wc / two_pi * dz / hz - 0.5
+                    v = hc / 2.0 - wc * inv_2pi * dz / hz - 0.5
                 else:
-                    v = (0.5 - math.asin(min(1.0, max(-1.0, dz / nrm))) / math.pi) * hc - 0.5
+                    v = (0.5 - math.atan2(dz, hz) * inv_pi) * hc - 0.5
                 if v < 0.0 or v > hc - 1.0:
-                    ok = 0.0
+                    nb = NEVER
                     break
                 c0f = math.floor(u)
                 ax = u - c0f
@@ -103,23 +107,19 @@ def _render_canvas(acc, wsum, birth, max_idx, mt, xs, ys, cyl, out, valid):
                         c = c1 if dc == 1 else c0
                         ws = wsum[r, c]
                         b = birth[r, c]
-                        if ws <= 0.0 or b < 0 or b > max_idx:
-                            ok = 0.0
+                        if ws <= 0.0 or b < 0:
+                            nb = NEVER
                         else:
+                            if b > nb:
+                                nb = b
                             wc_ = ax if dc == 1 else 1.0 - ax
                             val += wr * wc_ * (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (
                                 3.0 * ws)
-                if ok == 0.0:
+                if nb == NEVER:
                     break
                 tot += val
-            if ok > 0.0:
-                out[i, j] = tot / n_s
-                valid[i, j] = 1.0
-                n_valid += 1
-            else:
-                out[i, j] = 0.0
-                valid[i, j] = 0.0
-    return n_valid
+            newest[i, j] = nb
+            out[i, j] = tot / n_s if nb != NEVER else 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -225,16 +225,22 @@ class Registrar:
     :param min_overlap: least fraction of the frame that must see old enough canvas.
     :param min_texture: least gradient energy in the weakest rotation direction,
         (grey levels / px)^2 (below: ``low_texture``).
-    :param min_inliers: least fraction of pixels within ``huber`` at the end.
-    :param tolerance: a level stops iterating when the update is below this, rad.
+    :param min_inliers: least fraction of pixels within ``huber`` at the end (a right fit
+        leaves ~90 % or more within it under sensor noise; a false minimum from a far
+        prior ~60 %; 0.7 leaves room for 30 % of moving content).
+    :param tolerance: a level stops iterating when the update is below this fraction of
+        that level's pixel (a hundredth: far below what a canvas pixel shows).
+    :param finest: the finest level fitted (0: ``width``; 1: half of it, the template
+        still rendered at ``width`` and filtered down, so it is not aliased).
     :param texture_rank: which eigenvalue (ascending) of the rotation normal matrix must
-        reach ``min_texture``: 0 all three directions, 2 at least one (the weak ones are
-        damped towards the prior).
+        reach ``min_texture``: 0 all three directions, 2 at least one (the default: the
+        weak ones are damped towards the prior, so a horizon under a blank sky still
+        fixes the angles it can see; with none the measurement is refused).
     """
 
     def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 4), supersample=1,
-                 huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.5,
-                 tolerance=2e-5, texture_rank=0):
+                 huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.7,
+                 tolerance=0.01, texture_rank=2, finest=0):
         self.width = int(width)
         self.levels = int(levels)
         self.iterations = tuple(int(i) for i in iterations)
@@ -249,16 +255,28 @@ class Registrar:
         self.min_inliers = float(min_inliers)
         self.tolerance = float(tolerance)
         self.texture_rank = int(texture_rank)
+        self.finest = int(finest)
+        if not 0 <= self.finest < self.levels:
+            raise ValueError(f'finest must be in [0, levels), got {finest!r}')
         self._grid_key = None
         self.counts = {r: 0 for r in REASONS}   #: refused measurements by reason
         self.accepted = 0
         self.recent = 0   #: accepted against recent content (see ``recent_idx``)
+        self.alternative = 0   #: accepted from another prior than the IMU's (the mosaic's)
 
     def reset_counts(self):
         """Zero the counters."""
         self.counts = {r: 0 for r in REASONS}
         self.accepted = 0
         self.recent = 0
+        self.alternative = 0
+
+    def count(self, res):
+        """Count one frame's final result (``register(..., count=False)`` leaves it)."""
+        if res.ok:
+            self.accepted += 1
+        else:
+            self.counts[res.reason] += 1
 
     def _grid(self, cam):
         key = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
@@ -288,7 +306,7 @@ class Registrar:
         self._grid_key = key
 
     def register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection='equirectangular',
-                 recent_idx=None):
+                 recent_idx=None, count=True):
         """Measure the world-frame rotation that aligns ``frame`` (prior ``m0``) to the canvas.
 
         :param m0: 3x3 world-to-optical matrix of the prior orientation.
@@ -296,39 +314,62 @@ class Registrar:
         :param recent_idx: when that leaves too little overlap (the camera explores),
             try again with pixels born at ``recent_idx`` or earlier (counted in
             ``recent``); None: do not.
-        :returns: :class:`RegistrationResult` (also counted in ``counts``/``accepted``).
+        :param count: count the result in ``counts``/``accepted`` (else see :meth:`count`).
+        :returns: :class:`RegistrationResult`.
         """
-        res = self._register(frame, cam, m0, acc, wsum, birth, max_idx, projection)
+        self._grid(cam)
+        tmpl, newest = self.render(cam, m0, acc, wsum, birth, projection)
+        imgs = self._frame_levels(frame, cam)
+        res = self._fit(imgs, tmpl, newest <= max_idx, m0)
         if (not res.ok and res.reason == 'little_overlap' and recent_idx is not None
                 and recent_idx > max_idx):
-            res = self._register(frame, cam, m0, acc, wsum, birth, recent_idx, projection)
+            res = self._fit(imgs, tmpl, newest <= recent_idx, m0)
             if res.ok:
                 self.recent += 1
-        if res.ok:
-            self.accepted += 1
-        else:
-            self.counts[res.reason] += 1
+        if count:
+            self.count(res)
         return res
 
-    def _register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection):
-        import cv2
+    def render(self, cam, m0, acc, wsum, birth, projection='equirectangular'):
+        """The canvas grey in the level-0 grid at the prior ``m0``, and the newest birth of
+        the content each pixel uses (:data:`NEVER`: none)."""
         self._grid(cam)
         w0, h0 = self._size0
         tmpl = np.empty((h0, w0), np.float32)
-        valid = np.empty((h0, w0), np.float32)
-        n_valid = _render_canvas(acc, wsum, birth, int(max_idx), np.ascontiguousarray(m0.T),
-                                 self._xs, self._ys, projection == 'cylindrical', tmpl, valid)
-        overlap = n_valid / float(w0 * h0)
-        if overlap < self.min_overlap:
-            return RegistrationResult(False, 'little_overlap', overlap=overlap)
+        newest = np.empty((h0, w0), np.int32)
+        _render_canvas(acc, wsum, birth, np.ascontiguousarray(m0.T), self._xs, self._ys,
+                       projection == 'cylindrical', tmpl, newest)
+        return tmpl, newest
+
+    def _frame_levels(self, frame, cam):
+        """The frame's grey pyramid (kept for the next call with the same frame)."""
+        import cv2
+        cached = getattr(self, '_frame_cache', None)
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        w0, h0 = self._size0
         small = frame if (w0, h0) == (cam.width, cam.height) else cv2.resize(
             frame, (w0, h0), interpolation=cv2.INTER_AREA)
         grey = np.empty((h0, w0), np.float32)
         _grey(small, grey)
         imgs = [grey]
-        tmpls, valids = [tmpl], [valid]
         for _ in range(1, self.levels):
             imgs.append(cv2.pyrDown(imgs[-1]))
+        self._frame_cache = (frame, imgs)
+        return imgs
+
+    def _fit(self, imgs, tmpl, valid, m0):
+        """Gauss-Newton from the prior over the pyramid, against ``tmpl`` where ``valid``."""
+        import cv2
+        w0, h0 = self._size0
+        n_valid = int(np.count_nonzero(valid))
+        overlap = n_valid / float(w0 * h0)
+        if overlap < self.min_overlap:
+            return RegistrationResult(False, 'little_overlap', overlap=overlap)
+        valid = valid.astype(np.float32)
+        tmpl = np.where(valid > 0, tmpl, np.float32(0.0))
+        tmpls, valids = [tmpl], [valid]
+        for _ in range(1, self.levels):
             tv = cv2.pyrDown(tmpls[-1] * valids[-1])
             vv = cv2.pyrDown(valids[-1])
             ok = vv > 0.999
@@ -340,7 +381,8 @@ class Registrar:
         bvec = np.empty(4)
         texture = inl_frac = rms = 0.0
         kern = np.ones((3, 3), np.uint8)
-        for lev in range(self.levels - 1, -1, -1):
+        self.iterations_used = 0
+        for lev in range(self.levels - 1, self.finest - 1, -1):
             fx, fy, cx, cy = self._k[lev]
             t = tmpls[lev]
             gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
@@ -348,19 +390,25 @@ class Registrar:
             mask = cv2.erode(valids[lev].astype(np.uint8), kern)
             if mask.sum() < 30:
                 continue
+            # a level is converged when the update is below `tolerance` of its pixel
+            tol2 = (self.tolerance / fx) ** 2
+            damp = None
             for _ in range(self.iterations[self.levels - 1 - lev]):
                 n, se, sw, inl = _gn_accumulate(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy,
                                                 beta, self.huber, hmat, bvec)
+                self.iterations_used += 1
                 if n < 30:
                     return RegistrationResult(False, 'little_overlap', overlap=overlap)
-                # damping of the weak directions only (less gradient energy than
-                # min_texture): they keep the prior instead of fitting noise (a blank sky
-                # fixes no roll); the well-determined ones stay unbiased
-                thr = self.min_texture * n * fx * fx
-                ev, vec = np.linalg.eigh(hmat[:3, :3])
-                damp = np.zeros((4, 4))
-                damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
-                damp[3, 3] = 1e-9
+                if damp is None:
+                    # damping of the weak directions only (less gradient energy than
+                    # min_texture): they keep the prior instead of fitting noise (a blank
+                    # sky fixes no roll); the well-determined ones stay unbiased. The
+                    # pixels are the same all level long: set once per level.
+                    thr = self.min_texture * n * fx * fx
+                    ev, vec = np.linalg.eigh(hmat[:3, :3])
+                    damp = np.zeros((4, 4))
+                    damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
+                    damp[3, 3] = 1e-9
                 try:
                     d = np.linalg.solve(hmat + damp, bvec)
                 except np.linalg.LinAlgError:
@@ -369,9 +417,9 @@ class Registrar:
                     return RegistrationResult(False, 'diverged', overlap=overlap)
                 a = a @ _expm(d[:3]).T
                 beta += d[3]
-                if float(d[:3] @ d[:3]) < self.tolerance ** 2:
+                if float(d[:3] @ d[:3]) < tol2:
                     break
-            if lev == 0:
+            if lev == self.finest:
                 ev = np.linalg.eigvalsh(hmat[:3, :3])
                 texture = float(ev[self.texture_rank]) / (max(n, 1) * fx * fx)
                 inl_frac = inl / max(n, 1)
@@ -400,9 +448,9 @@ def warm_up():
     mark_birth(wsum, birth, np.arange(8, dtype=np.int64), np.arange(16, dtype=np.int64), 0)
     xs = np.zeros((1, 2, 2))
     out = np.empty((2, 2), np.float32)
-    valid = np.empty((2, 2), np.float32)
+    newest = np.empty((2, 2), np.int32)
     for cyl in (False, True):
-        _render_canvas(acc, wsum, birth, 0, np.eye(3), xs, xs, cyl, out, valid)
+        _render_canvas(acc, wsum, birth, np.eye(3), xs, xs, cyl, out, newest)
     _grey(np.zeros((2, 2, 3), np.uint8), out)
     img = np.zeros((4, 4), np.float32)
     g = np.zeros((4, 4), np.float32)

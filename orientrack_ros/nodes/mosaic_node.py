@@ -565,6 +565,8 @@ class MosaicNode(Node):
             'heading_correction_deg': f'{np.degrees(self.mosaic.heading_correction):.3f}',
             'correction_deg': f'{np.degrees(np.linalg.norm(self.mosaic.correction)):.3f}',
             'frames_registered': self.mosaic.registered,
+            'frames_registered_from_last_orientation': self.mosaic.registrar.alternative,
+            'frames_held_fill_only': self.mosaic.held,
             **{f'registration_fallback_{r}': self.mosaic.registrar.counts[r] for r in REASONS},
         }
         arr = DiagnosticArray()
