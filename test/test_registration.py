@@ -135,3 +135,26 @@ def test_cylindrical_canvas_registers_too():
     m.add(VIEW.render(qs[-1]), quat.multiply(rot(err), qs[-1]), CAM)
     assert m.last_registration.ok
     assert deg_between(m.orientation, qs[-1]) < 0.03
+
+
+def test_content_that_fixes_only_some_angles_corrects_those_and_keeps_the_prior_in_the_rest():
+    # horizontal stripes (random, not periodic): elevation and roll are visible,
+    # azimuth (world z) is not
+    import cv2
+    rows = np.random.default_rng(2).normal(0.0, 1.0, (1024, 1)).astype(np.float32)
+    rows = cv2.GaussianBlur(rows, (1, 0), 3.0)[:, 0]
+    band = np.clip(128 + 60 * rows / rows.std(), 0, 255).astype(np.uint8)
+    scene = np.repeat(np.repeat(band[:, None, None], 2048, axis=1), 3, axis=2)
+    view = P.ViewRenderer(scene, CAM, supersample=2)
+    m = P.Mosaic(W, H, blend='feather', registration='rotation', register_age=3,
+                 correction_gain=1.0, max_correction_step=1.0)
+    q = quat.from_euler(np.array([0.0, 0.0, 0.3]))
+    for _ in range(8):
+        m.add(view.render(q), q, CAM)
+    err = np.radians([0.0, 0.4, 0.4])     # world frame: elevation (about y) and azimuth
+    m.add(view.render(q), quat.multiply(rot(err), q), CAM)
+    assert m.last_registration.ok
+    c = np.degrees(m.correction)
+    # camera along world x: rotating about world y tilts it; corrected to 0.02 deg
+    assert c[1] == pytest.approx(-0.4, abs=0.02) and abs(c[0]) < 0.02
+    assert abs(c[2]) < 0.05          # the unseen angle: the prior kept, nothing invented

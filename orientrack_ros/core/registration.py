@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._kernel import njit
+from ._kernel import njit, prange
 
 REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual')
 
@@ -57,7 +57,7 @@ def mark_birth(wsum, birth, rows, cols, fidx):
 NEVER = np.iinfo(np.int32).max   #: ``newest`` of a template pixel the canvas cannot give
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
     """Grey canvas (feathered composite) seen along the rays of a pixel grid.
 
@@ -66,13 +66,12 @@ def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
     index) among the bilinear neighbours of every sub-sample, :data:`NEVER` where one is
     unpainted or off the canvas; so one render serves every content age (a pixel is
     usable against content born at ``max_idx`` or earlier when ``newest <= max_idx``).
-    Single-threaded: a few thousand rays, cheaper than waking a thread pool.
     """
     hc, wc = wsum.shape[0], wsum.shape[1]
     n_s, h, w = xs.shape[0], xs.shape[1], xs.shape[2]
     inv_2pi = 1.0 / (2.0 * math.pi)
     inv_pi = 1.0 / math.pi
-    for i in range(h):
+    for i in prange(h):
         for j in range(w):
             tot = 0.0
             nb = -1
@@ -400,7 +399,7 @@ class Registrar:
                 if n < 30:
                     return RegistrationResult(False, 'little_overlap', overlap=overlap)
                 if damp is None:
-                    # damping of the weak directions only (less gradient energy than
+                    # a prior on the weak directions only (less gradient energy than
                     # min_texture): they keep the prior instead of fitting noise (a blank
                     # sky fixes no roll); the well-determined ones stay unbiased. The
                     # pixels are the same all level long: set once per level.
@@ -409,8 +408,12 @@ class Registrar:
                     damp = np.zeros((4, 4))
                     damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
                     damp[3, 3] = 1e-9
+                # a Tikhonov term towards the prior (not towards the current estimate,
+                # whose fixed point would be wherever the noise leads the weak ones)
+                rhs = bvec.copy()
+                rhs[:3] -= damp[:3, :3] @ _logm(a.T)
                 try:
-                    d = np.linalg.solve(hmat + damp, bvec)
+                    d = np.linalg.solve(hmat + damp, rhs)
                 except np.linalg.LinAlgError:
                     return RegistrationResult(False, 'low_texture', overlap=overlap)
                 if not np.all(np.isfinite(d)):
