@@ -54,6 +54,30 @@ def mark_birth(wsum, birth, rows, cols, fidx):
                 birth[r, c] = fidx
 
 
+#: odd polynomial for atan on [0, 1] (least squares, max error 2.7e-7 rad: 1e-4 canvas px)
+_ATAN = np.array([0.99999663429418362, -0.33318301433462227, 0.19813199515207358,
+                  -0.1324746749720494, 0.079810166113083045,
+                  -0.033725014806539444, 0.0068423127945071299])
+
+
+@njit(cache=True, nogil=True, inline='always')
+def fast_atan2(y, x):
+    """atan2 to 3e-7 rad (a third of the cost of libm's; the render calls it twice a ray)."""
+    ax, ay = abs(x), abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.0
+    t = min(ax, ay) / mx
+    t2 = t * t
+    r = t * (_ATAN[0] + t2 * (_ATAN[1] + t2 * (_ATAN[2] + t2 * (_ATAN[3] + t2 * (
+        _ATAN[4] + t2 * (_ATAN[5] + t2 * _ATAN[6]))))))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    return -r if y < 0.0 else r
+
+
 NEVER = np.iinfo(np.int32).max   #: ``newest`` of a template pixel the canvas cannot give
 
 
@@ -80,7 +104,7 @@ def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
                 dx = mt[0, 0] * x + mt[0, 1] * y + mt[0, 2]
                 dy = mt[1, 0] * x + mt[1, 1] * y + mt[1, 2]
                 dz = mt[2, 0] * x + mt[2, 1] * y + mt[2, 2]
-                u = (0.5 - math.atan2(dy, dx) * inv_2pi) * wc - 0.5
+                u = (0.5 - fast_atan2(dy, dx) * inv_2pi) * wc - 0.5
                 hz = math.sqrt(dx * dx + dy * dy)
                 if cyl:
                     if hz < 1e-9:
@@ -88,7 +112,7 @@ def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
                         break
                     v = hc / 2.0 - wc * inv_2pi * dz / hz - 0.5
                 else:
-                    v = (0.5 - math.atan2(dz, hz) * inv_pi) * hc - 0.5
+                    v = (0.5 - fast_atan2(dz, hz) * inv_pi) * hc - 0.5
                 if v < 0.0 or v > hc - 1.0:
                     nb = NEVER
                     break
@@ -230,14 +254,17 @@ class Registrar:
     :param tolerance: a level stops iterating when the update is below this fraction of
         that level's pixel (a hundredth: far below what a canvas pixel shows).
     :param finest: the finest level fitted (0: ``width``; 1: half of it, the template
-        still rendered at ``width`` and filtered down, so it is not aliased).
+        still rendered at ``width`` and filtered down, so it is not aliased): 1 saves
+        3/4 of the Gauss-Newton pixels but leaves a few hundredths of a degree of noise
+        at rest (0.75 deg pixels). Level 0 converges in one or two iterations after
+        level 1, hence its cap of 2 in ``iterations``.
     :param texture_rank: which eigenvalue (ascending) of the rotation normal matrix must
         reach ``min_texture``: 0 all three directions, 2 at least one (the default: the
         weak ones are damped towards the prior, so a horizon under a blank sky still
         fixes the angles it can see; with none the measurement is refused).
     """
 
-    def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 4), supersample=1,
+    def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 2), supersample=1,
                  huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.7,
                  tolerance=0.01, texture_rank=2, finest=0):
         self.width = int(width)
@@ -455,6 +482,7 @@ def warm_up():
     for cyl in (False, True):
         _render_canvas(acc, wsum, birth, np.eye(3), xs, xs, cyl, out, newest)
     _grey(np.zeros((2, 2, 3), np.uint8), out)
+    fast_atan2(1.0, 1.0)
     img = np.zeros((4, 4), np.float32)
     g = np.zeros((4, 4), np.float32)
     _gn_accumulate(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5,
