@@ -492,7 +492,10 @@ class Mosaic:
                                            self.frames - self.register_age, self.projection,
                                            recent, count=False)
         res, used = measure(prior), prior
-        if not res.ok and res.reason in ('large_residual', 'diverged'):
+        if (not res.ok and res.reason in ('large_residual', 'diverged')
+                and self.registration == 'rotation'):
+            # (in 'heading' mode a painted orientation keeps the prior's tilt: it is no
+            # registered orientation to start from)
             for cand in self._candidates(prior):
                 r2 = measure(cand)
                 if r2.ok:
