@@ -463,8 +463,11 @@ class Mosaic:
         return n
 
     def _candidates(self, prior):
-        """Other priors to try when the IMU's disagrees with the canvas (a gyro fault, a
-        jump): the last registered orientation, and its constant-rate extrapolation."""
+        """Other priors to try when the IMU's disagrees with the canvas.
+
+        The last registered orientation and its constant-rate extrapolation (a gyro
+        fault, a jump of the prior).
+        """
         h = [x for x in self._history if x[2]]
         out = []
         if h and h[-1][0] == self.frames - 1:

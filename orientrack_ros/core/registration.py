@@ -357,8 +357,11 @@ class Registrar:
         return res
 
     def render(self, cam, m0, acc, wsum, birth, projection='equirectangular'):
-        """The canvas grey in the level-0 grid at the prior ``m0``, and the newest birth of
-        the content each pixel uses (:data:`NEVER`: none)."""
+        """Render the canvas grey in the level-0 grid at the prior ``m0``.
+
+        :returns: (template, newest): the grey, and the newest birth of the content each
+            pixel uses (:data:`NEVER`: none).
+        """
         self._grid(cam)
         w0, h0 = self._size0
         tmpl = np.empty((h0, w0), np.float32)
@@ -368,7 +371,7 @@ class Registrar:
         return tmpl, newest
 
     def _frame_levels(self, frame, cam):
-        """The frame's grey pyramid (kept for the next call with the same frame)."""
+        """Build the frame's grey pyramid (kept for the next call with the same frame)."""
         import cv2
         cached = getattr(self, '_frame_cache', None)
         if cached is not None and cached[0] is frame:
