@@ -217,6 +217,144 @@ def _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, beta, huber, hmat
     return n, se, sw, inl
 
 
+@njit(cache=True, nogil=True)
+def _expm_into(w0, w1, w2, out):
+    """Rotation matrix of the rotation vector (w0, w1, w2) into ``out`` (Rodrigues)."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    th = math.sqrt(th2)
+    if th < 1e-12:
+        s, c = 1.0, 0.0
+    else:
+        s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # I + s K + c K^2, K the cross-product matrix of w
+    out[0, 0] = 1.0 - c * (w1 * w1 + w2 * w2)
+    out[1, 1] = 1.0 - c * (w0 * w0 + w2 * w2)
+    out[2, 2] = 1.0 - c * (w0 * w0 + w1 * w1)
+    out[0, 1] = -s * w2 + c * w0 * w1
+    out[1, 0] = s * w2 + c * w0 * w1
+    out[0, 2] = s * w1 + c * w0 * w2
+    out[2, 0] = -s * w1 + c * w0 * w2
+    out[1, 2] = -s * w0 + c * w1 * w2
+    out[2, 1] = s * w0 + c * w1 * w2
+
+
+@njit(cache=True, nogil=True)
+def _logm_t(r, out):
+    """Rotation vector of the transpose of the rotation matrix ``r`` into ``out``."""
+    c = max(-1.0, min(1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    th = math.acos(c)
+    f = 0.5 if th < 1e-9 else th / (2.0 * math.sin(th))
+    out[0] = f * (r[1, 2] - r[2, 1])
+    out[1] = f * (r[2, 0] - r[0, 2])
+    out[2] = f * (r[0, 1] - r[1, 0])
+
+
+@njit(cache=True, nogil=True)
+def _solve4(m, b, x):
+    """Solve the 4x4 system m x = b (Gaussian elimination, partial pivoting).
+
+    Returns False when a pivot is zero (singular) or not finite.
+    """
+    w = np.empty((4, 5))
+    for i in range(4):
+        for j in range(4):
+            w[i, j] = m[i, j]
+        w[i, 4] = b[i]
+    for k in range(4):
+        p = k
+        for i in range(k + 1, 4):
+            if abs(w[i, k]) > abs(w[p, k]):
+                p = i
+        if not (abs(w[p, k]) > 0.0) or not math.isfinite(w[p, k]):
+            return False
+        if p != k:
+            for j in range(5):
+                w[k, j], w[p, j] = w[p, j], w[k, j]
+        for i in range(k + 1, 4):
+            f = w[i, k] / w[k, k]
+            for j in range(k, 5):
+                w[i, j] -= f * w[k, j]
+    for i in range(3, -1, -1):
+        acc = w[i, 4]
+        for j in range(i + 1, 4):
+            acc -= w[i, j] * x[j]
+        x[i] = acc / w[i, i]
+    return True
+
+
+#: :func:`_gn_level` status codes
+GN_OK, GN_LITTLE_OVERLAP, GN_SINGULAR, GN_DIVERGED = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def _gn_level(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, huber, iters, tol2, min_texture,
+              st, hmat, bvec):
+    """Gauss-Newton iterations of one pyramid level (at most ``iters``; see _fit).
+
+    ``a`` (3x3, updated in place): prior optical rays to true optical rays. ``st``
+    (6,): [brightness offset (in/out), pixels, weighted squared residual sum, weight
+    sum, inliers, iterations] of the last :func:`_gn_accumulate`. The directions with
+    less gradient energy than ``min_texture`` (set from the level's first normal
+    matrix) are held by a Tikhonov term towards the prior. Stops when the update is
+    below ``sqrt(tol2)`` rad. Returns a ``GN_*`` status.
+    """
+    damp = np.zeros((4, 4))
+    m4 = np.empty((4, 4))
+    h3 = np.empty((3, 3))
+    rhs = np.empty(4)
+    d = np.empty(4)
+    lg = np.empty(3)
+    ex = np.empty((3, 3))
+    a2 = np.empty((3, 3))
+    st[5] = 0.0
+    for it in range(iters):
+        n, se, sw, inl = _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, st[0],
+                                        huber, hmat, bvec)
+        st[1], st[2], st[3], st[4] = n, se, sw, inl
+        st[5] += 1.0
+        if n < 30:
+            return GN_LITTLE_OVERLAP
+        if it == 0:
+            thr = min_texture * n * fx * fx
+            for i in range(3):
+                for j in range(3):
+                    h3[i, j] = hmat[i, j]
+            ev, vec = np.linalg.eigh(h3)
+            for i in range(3):
+                for j in range(3):
+                    v = 0.0
+                    for k in range(3):
+                        if ev[k] < thr:
+                            v += vec[i, k] * thr * vec[j, k]
+                    damp[i, j] = v
+            damp[3, 3] = 1e-9
+        _logm_t(a, lg)
+        for i in range(4):
+            rhs[i] = bvec[i]
+        for i in range(3):
+            rhs[i] -= damp[i, 0] * lg[0] + damp[i, 1] * lg[1] + damp[i, 2] * lg[2]
+        for i in range(4):
+            for j in range(4):
+                m4[i, j] = hmat[i, j] + damp[i, j]
+        if not _solve4(m4, rhs, d):
+            return GN_SINGULAR
+        if not (math.isfinite(d[0]) and math.isfinite(d[1]) and math.isfinite(d[2])
+                and math.isfinite(d[3])):
+            return GN_DIVERGED
+        # a <- a exp(d)^T
+        _expm_into(d[0], d[1], d[2], ex)
+        for i in range(3):
+            for j in range(3):
+                a2[i, j] = a[i, 0] * ex[j, 0] + a[i, 1] * ex[j, 1] + a[i, 2] * ex[j, 2]
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = a2[i, j]
+        st[0] += d[3]
+        if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < tol2:
+            break
+    return GN_OK
+
+
 def _expm(w):
     """Rotation matrix of a rotation vector (Rodrigues)."""
     th = math.sqrt(float(w @ w))
@@ -405,7 +543,7 @@ class Registrar:
             tmpls.append(np.where(ok, tv / np.maximum(vv, 1e-6), 0.0).astype(np.float32))
             valids.append(ok.astype(np.float32))
         a = np.eye(3)
-        beta = 0.0
+        st = np.zeros(6)   # brightness offset first: it carries over the levels
         hmat = np.empty((4, 4))
         bvec = np.empty(4)
         texture = inl_frac = rms = 0.0
@@ -419,39 +557,22 @@ class Registrar:
             mask = cv2.erode(valids[lev].astype(np.uint8), kern)
             if mask.sum() < 30:
                 continue
-            # a level is converged when the update is below `tolerance` of its pixel
-            tol2 = (self.tolerance / fx) ** 2
-            damp = None
-            for _ in range(self.iterations[self.levels - 1 - lev]):
-                n, se, sw, inl = _gn_accumulate(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy,
-                                                beta, self.huber, hmat, bvec)
-                self.iterations_used += 1
-                if n < 30:
-                    return RegistrationResult(False, 'little_overlap', overlap=overlap)
-                if damp is None:
-                    # a prior on the weak directions only (less gradient energy than
-                    # min_texture): they keep the prior instead of fitting noise (a blank
-                    # sky fixes no roll); the well-determined ones stay unbiased. The
-                    # pixels are the same all level long: set once per level.
-                    thr = self.min_texture * n * fx * fx
-                    ev, vec = np.linalg.eigh(hmat[:3, :3])
-                    damp = np.zeros((4, 4))
-                    damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
-                    damp[3, 3] = 1e-9
-                # a Tikhonov term towards the prior (not towards the current estimate,
-                # whose fixed point would be wherever the noise leads the weak ones)
-                rhs = bvec.copy()
-                rhs[:3] -= damp[:3, :3] @ _logm(a.T)
-                try:
-                    d = np.linalg.solve(hmat + damp, rhs)
-                except np.linalg.LinAlgError:
-                    return RegistrationResult(False, 'low_texture', overlap=overlap)
-                if not np.all(np.isfinite(d)):
-                    return RegistrationResult(False, 'diverged', overlap=overlap)
-                a = a @ _expm(d[:3]).T
-                beta += d[3]
-                if float(d[:3] @ d[:3]) < tol2:
-                    break
+            # a level is converged when the update is below `tolerance` of its pixel;
+            # the weak directions (less gradient energy than min_texture) are held at
+            # the prior by a Tikhonov term (not damped towards the current estimate,
+            # whose fixed point would be wherever the noise leads them): a blank sky
+            # fixes no roll, the well-determined directions stay unbiased
+            status = _gn_level(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy, self.huber,
+                               self.iterations[self.levels - 1 - lev],
+                               (self.tolerance / fx) ** 2, self.min_texture, st, hmat, bvec)
+            self.iterations_used += int(st[5])
+            n, se, sw, inl = int(st[1]), st[2], st[3], int(st[4])
+            if status == GN_LITTLE_OVERLAP:
+                return RegistrationResult(False, 'little_overlap', overlap=overlap)
+            if status == GN_SINGULAR:
+                return RegistrationResult(False, 'low_texture', overlap=overlap)
+            if status == GN_DIVERGED:
+                return RegistrationResult(False, 'diverged', overlap=overlap)
             if lev == self.finest:
                 ev = np.linalg.eigvalsh(hmat[:3, :3])
                 texture = float(ev[self.texture_rank]) / (max(n, 1) * fx * fx)
@@ -490,3 +611,5 @@ def warm_up():
     g = np.zeros((4, 4), np.float32)
     _gn_accumulate(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5,
                    0.0, 1.0, np.empty((4, 4)), np.empty(4))
+    _gn_level(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5, 1.0,
+              1, 1e-10, 4.0, np.zeros(6), np.empty((4, 4)), np.empty(4))
