@@ -5,6 +5,7 @@ import pytest
 
 from orientrack_ros.core import panorama as P
 from orientrack_ros.core import quaternion as quat
+from orientrack_ros.core import registration as R
 from orientrack_ros.core.metrics import error_angles
 
 W, H = 1024, 512
@@ -158,3 +159,23 @@ def test_content_that_fixes_only_some_angles_corrects_those_and_keeps_the_prior_
     # camera along world x: rotating about world y tilts it; corrected to 0.02 deg
     assert c[1] == pytest.approx(-0.4, abs=0.02) and abs(c[0]) < 0.02
     assert abs(c[2]) < 0.05          # the unseen angle: the prior kept, nothing invented
+
+
+def test_gn_kernel_helpers_match_numpy():
+    """The compiled 4x4 solve and exp/log maps of _gn_level agree with numpy's."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.normal(size=(4, 4))
+        m = a @ a.T + 0.1 * np.eye(4)
+        b = rng.normal(size=4)
+        x = np.empty(4)
+        assert R._solve4(m, b, x)
+        np.testing.assert_allclose(x, np.linalg.solve(m, b), rtol=1e-9, atol=1e-12)
+        w = rng.normal(size=3) * rng.uniform(1e-6, 2.0)
+        ex = np.empty((3, 3))
+        R._expm_into(w[0], w[1], w[2], ex)
+        np.testing.assert_allclose(ex, R._expm(w), atol=1e-12)
+        lg = np.empty(3)
+        R._logm_t(ex, lg)
+        np.testing.assert_allclose(lg, R._logm(ex.T), atol=1e-9)
+    assert not R._solve4(np.zeros((4, 4)), np.ones(4), np.empty(4))
