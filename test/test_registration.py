@@ -5,6 +5,7 @@ import pytest
 
 from orientrack_ros.core import panorama as P
 from orientrack_ros.core import quaternion as quat
+from orientrack_ros.core import registration as R
 from orientrack_ros.core.metrics import error_angles
 
 W, H = 1024, 512
@@ -88,16 +89,27 @@ def test_fallbacks_are_counted_by_reason_and_reset_clears_the_correction():
     for q in pan(6, step=0.6):          # 34 deg per frame: never old content in view
         m.add(VIEW.render(q), q, CAM)
     assert m.registrar.counts['little_overlap'] == 2 and m.registered == 0
-    # a wrong prior far outside the search range: refused, not applied
+    # a wrong prior far outside the search range: refused as a measurement of the IMU's
+    # prior; the frame is then registered from the last registered orientation (a gyro
+    # fault or a jump of the prior), and painted where its content belongs
     m = P.Mosaic(W, H, blend='feather', registration='rotation', register_age=3)
     qs = pan(8, step=0.005)
     for q in qs:
         m.add(VIEW.render(q), q, CAM)
-    before = m.correction.copy()
     m.add(VIEW.render(qs[-1]), quat.multiply(rot([0.0, 0.0, 0.6]), qs[-1]), CAM)
+    assert m.last_registration.ok and m.registrar.alternative == 1
+    assert deg_between(m.orientation, qs[-1]) < 0.05
+    # content that matches nothing on the canvas (noise): refused, not applied, and the
+    # frame is held: it paints only where nothing was painted, never over the canvas
+    before = m.correction.copy()
+    acc0, wsum0 = m.acc.copy(), m.wsum.copy()
+    noise = np.random.default_rng(1).integers(0, 256, (CAM.height, CAM.width, 3), np.uint8)
+    m.add(noise, qs[-1], CAM)
     assert not m.last_registration.ok
-    assert m.last_registration.reason in ('diverged', 'large_residual', 'low_texture')
-    assert np.allclose(m.correction, before)
+    assert m.last_registration.reason in ('diverged', 'large_residual')
+    assert np.allclose(m.correction, before) and m.held == 1
+    old = wsum0 > 0
+    assert np.array_equal(m.acc[old], acc0[old]) and np.array_equal(m.wsum[old], wsum0[old])
     m._correction = rot([0.01, 0.0, 0.0])
     m.reset_correction()
     assert np.all(m.correction == 0.0) and m.orientation is None
@@ -124,3 +136,46 @@ def test_cylindrical_canvas_registers_too():
     m.add(VIEW.render(qs[-1]), quat.multiply(rot(err), qs[-1]), CAM)
     assert m.last_registration.ok
     assert deg_between(m.orientation, qs[-1]) < 0.03
+
+
+def test_content_that_fixes_only_some_angles_corrects_those_and_keeps_the_prior_in_the_rest():
+    # horizontal stripes (random, not periodic): elevation and roll are visible,
+    # azimuth (world z) is not
+    import cv2
+    rows = np.random.default_rng(2).normal(0.0, 1.0, (1024, 1)).astype(np.float32)
+    rows = cv2.GaussianBlur(rows, (1, 0), 3.0)[:, 0]
+    band = np.clip(128 + 60 * rows / rows.std(), 0, 255).astype(np.uint8)
+    scene = np.repeat(np.repeat(band[:, None, None], 2048, axis=1), 3, axis=2)
+    view = P.ViewRenderer(scene, CAM, supersample=2)
+    m = P.Mosaic(W, H, blend='feather', registration='rotation', register_age=3,
+                 correction_gain=1.0, max_correction_step=1.0)
+    q = quat.from_euler(np.array([0.0, 0.0, 0.3]))
+    for _ in range(8):
+        m.add(view.render(q), q, CAM)
+    err = np.radians([0.0, 0.4, 0.4])     # world frame: elevation (about y) and azimuth
+    m.add(view.render(q), quat.multiply(rot(err), q), CAM)
+    assert m.last_registration.ok
+    c = np.degrees(m.correction)
+    # camera along world x: rotating about world y tilts it; corrected to 0.02 deg
+    assert c[1] == pytest.approx(-0.4, abs=0.02) and abs(c[0]) < 0.02
+    assert abs(c[2]) < 0.05          # the unseen angle: the prior kept, nothing invented
+
+
+def test_gn_kernel_helpers_match_numpy():
+    """The compiled 4x4 solve and exp/log maps of _gn_level agree with numpy's."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        a = rng.normal(size=(4, 4))
+        m = a @ a.T + 0.1 * np.eye(4)
+        b = rng.normal(size=4)
+        x = np.empty(4)
+        assert R._solve4(m, b, x)
+        np.testing.assert_allclose(x, np.linalg.solve(m, b), rtol=1e-9, atol=1e-12)
+        w = rng.normal(size=3) * rng.uniform(1e-6, 2.0)
+        ex = np.empty((3, 3))
+        R._expm_into(w[0], w[1], w[2], ex)
+        np.testing.assert_allclose(ex, R._expm(w), atol=1e-12)
+        lg = np.empty(3)
+        R._logm_t(ex, lg)
+        np.testing.assert_allclose(lg, R._logm(ex.T), atol=1e-9)
+    assert not R._solve4(np.zeros((4, 4)), np.ones(4), np.empty(4))

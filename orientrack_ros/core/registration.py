@@ -54,40 +54,67 @@ def mark_birth(wsum, birth, rows, cols, fidx):
                 birth[r, c] = fidx
 
 
+#: odd polynomial for atan on [0, 1] (least squares, max error 2.7e-7 rad: 1e-4 canvas px)
+_ATAN = np.array([0.99999663429418362, -0.33318301433462227, 0.19813199515207358,
+                  -0.1324746749720494, 0.079810166113083045,
+                  -0.033725014806539444, 0.0068423127945071299])
+
+
+@njit(cache=True, nogil=True, inline='always')
+def fast_atan2(y, x):
+    """atan2 to 3e-7 rad (a third of the cost of libm's; the render calls it twice a ray)."""
+    ax, ay = abs(x), abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.0
+    t = min(ax, ay) / mx
+    t2 = t * t
+    r = t * (_ATAN[0] + t2 * (_ATAN[1] + t2 * (_ATAN[2] + t2 * (_ATAN[3] + t2 * (
+        _ATAN[4] + t2 * (_ATAN[5] + t2 * _ATAN[6]))))))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    return -r if y < 0.0 else r
+
+
+NEVER = np.iinfo(np.int32).max   #: ``newest`` of a template pixel the canvas cannot give
+
+
 @njit(cache=True, nogil=True, parallel=True)
-def _render_canvas(acc, wsum, birth, max_idx, mt, xs, ys, cyl, out, valid):
+def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
     """Grey canvas (feathered composite) seen along the rays of a pixel grid.
 
     ``xs``/``ys`` (S, h, w): normalised optical coordinates of S sub-samples per pixel;
-    ``mt`` maps optical rays to world rays. A pixel is valid when every bilinear
-    neighbour of every sub-sample is painted and born at ``max_idx`` or earlier.
+    ``mt`` maps optical rays to world rays. ``newest[i, j]``: the latest birth (frame
+    index) among the bilinear neighbours of every sub-sample, :data:`NEVER` where one is
+    unpainted or off the canvas; so one render serves every content age (a pixel is
+    usable against content born at ``max_idx`` or earlier when ``newest <= max_idx``).
     """
     hc, wc = wsum.shape[0], wsum.shape[1]
     n_s, h, w = xs.shape[0], xs.shape[1], xs.shape[2]
-    two_pi = 2.0 * math.pi
-    n_valid = 0
+    inv_2pi = 1.0 / (2.0 * math.pi)
+    inv_pi = 1.0 / math.pi
     for i in prange(h):
         for j in range(w):
             tot = 0.0
-            ok = 1.0
+            nb = -1
             for s in range(n_s):
                 x, y = xs[s, i, j], ys[s, i, j]
                 dx = mt[0, 0] * x + mt[0, 1] * y + mt[0, 2]
                 dy = mt[1, 0] * x + mt[1, 1] * y + mt[1, 2]
                 dz = mt[2, 0] * x + mt[2, 1] * y + mt[2, 2]
-                nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                az = math.atan2(dy, dx)
-                u = (0.5 - az / two_pi) * wc - 0.5
+                u = (0.5 - fast_atan2(dy, dx) * inv_2pi) * wc - 0.5
+                hz = math.sqrt(dx * dx + dy * dy)
                 if cyl:
-                    hz = math.sqrt(dx * dx + dy * dy)
                     if hz < 1e-9:
-                        ok = 0.0
+                        nb = NEVER
                         break
-                    v = hc / 2.0 - wc / two_pi * dz / hz - 0.5
+                    v = hc / 2.0 - wc * inv_2pi * dz / hz - 0.5
                 else:
-                    v = (0.5 - math.asin(min(1.0, max(-1.0, dz / nrm))) / math.pi) * hc - 0.5
+                    v = (0.5 - fast_atan2(dz, hz) * inv_pi) * hc - 0.5
                 if v < 0.0 or v > hc - 1.0:
-                    ok = 0.0
+                    nb = NEVER
                     break
                 c0f = math.floor(u)
                 ax = u - c0f
@@ -103,23 +130,19 @@ def _render_canvas(acc, wsum, birth, max_idx, mt, xs, ys, cyl, out, valid):
                         c = c1 if dc == 1 else c0
                         ws = wsum[r, c]
                         b = birth[r, c]
-                        if ws <= 0.0 or b < 0 or b > max_idx:
-                            ok = 0.0
+                        if ws <= 0.0 or b < 0:
+                            nb = NEVER
                         else:
+                            if b > nb:
+                                nb = b
                             wc_ = ax if dc == 1 else 1.0 - ax
                             val += wr * wc_ * (acc[r, c, 0] + acc[r, c, 1] + acc[r, c, 2]) / (
                                 3.0 * ws)
-                if ok == 0.0:
+                if nb == NEVER:
                     break
                 tot += val
-            if ok > 0.0:
-                out[i, j] = tot / n_s
-                valid[i, j] = 1.0
-                n_valid += 1
-            else:
-                out[i, j] = 0.0
-                valid[i, j] = 0.0
-    return n_valid
+            newest[i, j] = nb
+            out[i, j] = tot / n_s if nb != NEVER else 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -194,6 +217,144 @@ def _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, beta, huber, hmat
     return n, se, sw, inl
 
 
+@njit(cache=True, nogil=True)
+def _expm_into(w0, w1, w2, out):
+    """Rotation matrix of the rotation vector (w0, w1, w2) into ``out`` (Rodrigues)."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    th = math.sqrt(th2)
+    if th < 1e-12:
+        s, c = 1.0, 0.0
+    else:
+        s, c = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    # I + s K + c K^2, K the cross-product matrix of w
+    out[0, 0] = 1.0 - c * (w1 * w1 + w2 * w2)
+    out[1, 1] = 1.0 - c * (w0 * w0 + w2 * w2)
+    out[2, 2] = 1.0 - c * (w0 * w0 + w1 * w1)
+    out[0, 1] = -s * w2 + c * w0 * w1
+    out[1, 0] = s * w2 + c * w0 * w1
+    out[0, 2] = s * w1 + c * w0 * w2
+    out[2, 0] = -s * w1 + c * w0 * w2
+    out[1, 2] = -s * w0 + c * w1 * w2
+    out[2, 1] = s * w0 + c * w1 * w2
+
+
+@njit(cache=True, nogil=True)
+def _logm_t(r, out):
+    """Rotation vector of the transpose of the rotation matrix ``r`` into ``out``."""
+    c = max(-1.0, min(1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    th = math.acos(c)
+    f = 0.5 if th < 1e-9 else th / (2.0 * math.sin(th))
+    out[0] = f * (r[1, 2] - r[2, 1])
+    out[1] = f * (r[2, 0] - r[0, 2])
+    out[2] = f * (r[0, 1] - r[1, 0])
+
+
+@njit(cache=True, nogil=True)
+def _solve4(m, b, x):
+    """Solve the 4x4 system m x = b (Gaussian elimination, partial pivoting).
+
+    Returns False when a pivot is zero (singular) or not finite.
+    """
+    w = np.empty((4, 5))
+    for i in range(4):
+        for j in range(4):
+            w[i, j] = m[i, j]
+        w[i, 4] = b[i]
+    for k in range(4):
+        p = k
+        for i in range(k + 1, 4):
+            if abs(w[i, k]) > abs(w[p, k]):
+                p = i
+        if not (abs(w[p, k]) > 0.0) or not math.isfinite(w[p, k]):
+            return False
+        if p != k:
+            for j in range(5):
+                w[k, j], w[p, j] = w[p, j], w[k, j]
+        for i in range(k + 1, 4):
+            f = w[i, k] / w[k, k]
+            for j in range(k, 5):
+                w[i, j] -= f * w[k, j]
+    for i in range(3, -1, -1):
+        acc = w[i, 4]
+        for j in range(i + 1, 4):
+            acc -= w[i, j] * x[j]
+        x[i] = acc / w[i, i]
+    return True
+
+
+#: :func:`_gn_level` status codes
+GN_OK, GN_LITTLE_OVERLAP, GN_SINGULAR, GN_DIVERGED = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def _gn_level(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, huber, iters, tol2, min_texture,
+              st, hmat, bvec):
+    """Gauss-Newton iterations of one pyramid level (at most ``iters``; see _fit).
+
+    ``a`` (3x3, updated in place): prior optical rays to true optical rays. ``st``
+    (6,): [brightness offset (in/out), pixels, weighted squared residual sum, weight
+    sum, inliers, iterations] of the last :func:`_gn_accumulate`. The directions with
+    less gradient energy than ``min_texture`` (set from the level's first normal
+    matrix) are held by a Tikhonov term towards the prior. Stops when the update is
+    below ``sqrt(tol2)`` rad. Returns a ``GN_*`` status.
+    """
+    damp = np.zeros((4, 4))
+    m4 = np.empty((4, 4))
+    h3 = np.empty((3, 3))
+    rhs = np.empty(4)
+    d = np.empty(4)
+    lg = np.empty(3)
+    ex = np.empty((3, 3))
+    a2 = np.empty((3, 3))
+    st[5] = 0.0
+    for it in range(iters):
+        n, se, sw, inl = _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, st[0],
+                                        huber, hmat, bvec)
+        st[1], st[2], st[3], st[4] = n, se, sw, inl
+        st[5] += 1.0
+        if n < 30:
+            return GN_LITTLE_OVERLAP
+        if it == 0:
+            thr = min_texture * n * fx * fx
+            for i in range(3):
+                for j in range(3):
+                    h3[i, j] = hmat[i, j]
+            ev, vec = np.linalg.eigh(h3)
+            for i in range(3):
+                for j in range(3):
+                    v = 0.0
+                    for k in range(3):
+                        if ev[k] < thr:
+                            v += vec[i, k] * thr * vec[j, k]
+                    damp[i, j] = v
+            damp[3, 3] = 1e-9
+        _logm_t(a, lg)
+        for i in range(4):
+            rhs[i] = bvec[i]
+        for i in range(3):
+            rhs[i] -= damp[i, 0] * lg[0] + damp[i, 1] * lg[1] + damp[i, 2] * lg[2]
+        for i in range(4):
+            for j in range(4):
+                m4[i, j] = hmat[i, j] + damp[i, j]
+        if not _solve4(m4, rhs, d):
+            return GN_SINGULAR
+        if not (math.isfinite(d[0]) and math.isfinite(d[1]) and math.isfinite(d[2])
+                and math.isfinite(d[3])):
+            return GN_DIVERGED
+        # a <- a exp(d)^T
+        _expm_into(d[0], d[1], d[2], ex)
+        for i in range(3):
+            for j in range(3):
+                a2[i, j] = a[i, 0] * ex[j, 0] + a[i, 1] * ex[j, 1] + a[i, 2] * ex[j, 2]
+        for i in range(3):
+            for j in range(3):
+                a[i, j] = a2[i, j]
+        st[0] += d[3]
+        if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < tol2:
+            break
+    return GN_OK
+
+
 def _expm(w):
     """Rotation matrix of a rotation vector (Rodrigues)."""
     th = math.sqrt(float(w @ w))
@@ -225,16 +386,25 @@ class Registrar:
     :param min_overlap: least fraction of the frame that must see old enough canvas.
     :param min_texture: least gradient energy in the weakest rotation direction,
         (grey levels / px)^2 (below: ``low_texture``).
-    :param min_inliers: least fraction of pixels within ``huber`` at the end.
-    :param tolerance: a level stops iterating when the update is below this, rad.
+    :param min_inliers: least fraction of pixels within ``huber`` at the end (a right fit
+        leaves ~90 % or more within it under sensor noise; a false minimum from a far
+        prior ~60 %; 0.7 leaves room for 30 % of moving content).
+    :param tolerance: a level stops iterating when the update is below this fraction of
+        that level's pixel (a hundredth: far below what a canvas pixel shows).
+    :param finest: the finest level fitted (0: ``width``; 1: half of it, the template
+        still rendered at ``width`` and filtered down, so it is not aliased): 1 saves
+        3/4 of the Gauss-Newton pixels but leaves a few hundredths of a degree of noise
+        at rest (0.75 deg pixels). Level 0 converges in one or two iterations after
+        level 1, hence its cap of 2 in ``iterations``.
     :param texture_rank: which eigenvalue (ascending) of the rotation normal matrix must
-        reach ``min_texture``: 0 all three directions, 2 at least one (the weak ones are
-        damped towards the prior).
+        reach ``min_texture``: 0 all three directions, 2 at least one (the default: the
+        weak ones are damped towards the prior, so a horizon under a blank sky still
+        fixes the angles it can see; with none the measurement is refused).
     """
 
-    def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 4), supersample=1,
-                 huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.5,
-                 tolerance=2e-5, texture_rank=0):
+    def __init__(self, width=160, levels=4, iterations=(8, 8, 6, 2), supersample=1,
+                 huber=12.0, max_angle=0.25, min_overlap=0.15, min_texture=4.0, min_inliers=0.7,
+                 tolerance=0.01, texture_rank=2, finest=0):
         self.width = int(width)
         self.levels = int(levels)
         self.iterations = tuple(int(i) for i in iterations)
@@ -249,16 +419,28 @@ class Registrar:
         self.min_inliers = float(min_inliers)
         self.tolerance = float(tolerance)
         self.texture_rank = int(texture_rank)
+        self.finest = int(finest)
+        if not 0 <= self.finest < self.levels:
+            raise ValueError(f'finest must be in [0, levels), got {finest!r}')
         self._grid_key = None
         self.counts = {r: 0 for r in REASONS}   #: refused measurements by reason
         self.accepted = 0
         self.recent = 0   #: accepted against recent content (see ``recent_idx``)
+        self.alternative = 0   #: accepted from another prior than the IMU's (the mosaic's)
 
     def reset_counts(self):
         """Zero the counters."""
         self.counts = {r: 0 for r in REASONS}
         self.accepted = 0
         self.recent = 0
+        self.alternative = 0
+
+    def count(self, res):
+        """Count one frame's final result (``register(..., count=False)`` leaves it)."""
+        if res.ok:
+            self.accepted += 1
+        else:
+            self.counts[res.reason] += 1
 
     def _grid(self, cam):
         key = (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
@@ -288,7 +470,7 @@ class Registrar:
         self._grid_key = key
 
     def register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection='equirectangular',
-                 recent_idx=None):
+                 recent_idx=None, count=True):
         """Measure the world-frame rotation that aligns ``frame`` (prior ``m0``) to the canvas.
 
         :param m0: 3x3 world-to-optical matrix of the prior orientation.
@@ -296,51 +478,78 @@ class Registrar:
         :param recent_idx: when that leaves too little overlap (the camera explores),
             try again with pixels born at ``recent_idx`` or earlier (counted in
             ``recent``); None: do not.
-        :returns: :class:`RegistrationResult` (also counted in ``counts``/``accepted``).
+        :param count: count the result in ``counts``/``accepted`` (else see :meth:`count`).
+        :returns: :class:`RegistrationResult`.
         """
-        res = self._register(frame, cam, m0, acc, wsum, birth, max_idx, projection)
+        self._grid(cam)
+        tmpl, newest = self.render(cam, m0, acc, wsum, birth, projection)
+        imgs = self._frame_levels(frame, cam)
+        res = self._fit(imgs, tmpl, newest <= max_idx, m0)
         if (not res.ok and res.reason == 'little_overlap' and recent_idx is not None
                 and recent_idx > max_idx):
-            res = self._register(frame, cam, m0, acc, wsum, birth, recent_idx, projection)
+            res = self._fit(imgs, tmpl, newest <= recent_idx, m0)
             if res.ok:
                 self.recent += 1
-        if res.ok:
-            self.accepted += 1
-        else:
-            self.counts[res.reason] += 1
+        if count:
+            self.count(res)
         return res
 
-    def _register(self, frame, cam, m0, acc, wsum, birth, max_idx, projection):
-        import cv2
+    def render(self, cam, m0, acc, wsum, birth, projection='equirectangular'):
+        """Render the canvas grey in the level-0 grid at the prior ``m0``.
+
+        :returns: (template, newest): the grey, and the newest birth of the content each
+            pixel uses (:data:`NEVER`: none).
+        """
         self._grid(cam)
         w0, h0 = self._size0
         tmpl = np.empty((h0, w0), np.float32)
-        valid = np.empty((h0, w0), np.float32)
-        n_valid = _render_canvas(acc, wsum, birth, int(max_idx), np.ascontiguousarray(m0.T),
-                                 self._xs, self._ys, projection == 'cylindrical', tmpl, valid)
-        overlap = n_valid / float(w0 * h0)
-        if overlap < self.min_overlap:
-            return RegistrationResult(False, 'little_overlap', overlap=overlap)
+        newest = np.empty((h0, w0), np.int32)
+        _render_canvas(acc, wsum, birth, np.ascontiguousarray(m0.T), self._xs, self._ys,
+                       projection == 'cylindrical', tmpl, newest)
+        return tmpl, newest
+
+    def _frame_levels(self, frame, cam):
+        """Build the frame's grey pyramid (kept for the next call with the same frame)."""
+        import cv2
+        cached = getattr(self, '_frame_cache', None)
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        w0, h0 = self._size0
         small = frame if (w0, h0) == (cam.width, cam.height) else cv2.resize(
             frame, (w0, h0), interpolation=cv2.INTER_AREA)
         grey = np.empty((h0, w0), np.float32)
         _grey(small, grey)
         imgs = [grey]
-        tmpls, valids = [tmpl], [valid]
         for _ in range(1, self.levels):
             imgs.append(cv2.pyrDown(imgs[-1]))
+        self._frame_cache = (frame, imgs)
+        return imgs
+
+    def _fit(self, imgs, tmpl, valid, m0):
+        """Gauss-Newton from the prior over the pyramid, against ``tmpl`` where ``valid``."""
+        import cv2
+        w0, h0 = self._size0
+        n_valid = int(np.count_nonzero(valid))
+        overlap = n_valid / float(w0 * h0)
+        if overlap < self.min_overlap:
+            return RegistrationResult(False, 'little_overlap', overlap=overlap)
+        valid = valid.astype(np.float32)
+        tmpl = np.where(valid > 0, tmpl, np.float32(0.0))
+        tmpls, valids = [tmpl], [valid]
+        for _ in range(1, self.levels):
             tv = cv2.pyrDown(tmpls[-1] * valids[-1])
             vv = cv2.pyrDown(valids[-1])
             ok = vv > 0.999
             tmpls.append(np.where(ok, tv / np.maximum(vv, 1e-6), 0.0).astype(np.float32))
             valids.append(ok.astype(np.float32))
         a = np.eye(3)
-        beta = 0.0
+        st = np.zeros(6)   # brightness offset first: it carries over the levels
         hmat = np.empty((4, 4))
         bvec = np.empty(4)
         texture = inl_frac = rms = 0.0
         kern = np.ones((3, 3), np.uint8)
-        for lev in range(self.levels - 1, -1, -1):
+        self.iterations_used = 0
+        for lev in range(self.levels - 1, self.finest - 1, -1):
             fx, fy, cx, cy = self._k[lev]
             t = tmpls[lev]
             gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
@@ -348,30 +557,23 @@ class Registrar:
             mask = cv2.erode(valids[lev].astype(np.uint8), kern)
             if mask.sum() < 30:
                 continue
-            for _ in range(self.iterations[self.levels - 1 - lev]):
-                n, se, sw, inl = _gn_accumulate(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy,
-                                                beta, self.huber, hmat, bvec)
-                if n < 30:
-                    return RegistrationResult(False, 'little_overlap', overlap=overlap)
-                # damping of the weak directions only (less gradient energy than
-                # min_texture): they keep the prior instead of fitting noise (a blank sky
-                # fixes no roll); the well-determined ones stay unbiased
-                thr = self.min_texture * n * fx * fx
-                ev, vec = np.linalg.eigh(hmat[:3, :3])
-                damp = np.zeros((4, 4))
-                damp[:3, :3] = (vec * np.where(ev < thr, thr, 0.0)) @ vec.T
-                damp[3, 3] = 1e-9
-                try:
-                    d = np.linalg.solve(hmat + damp, bvec)
-                except np.linalg.LinAlgError:
-                    return RegistrationResult(False, 'low_texture', overlap=overlap)
-                if not np.all(np.isfinite(d)):
-                    return RegistrationResult(False, 'diverged', overlap=overlap)
-                a = a @ _expm(d[:3]).T
-                beta += d[3]
-                if float(d[:3] @ d[:3]) < self.tolerance ** 2:
-                    break
-            if lev == 0:
+            # a level is converged when the update is below `tolerance` of its pixel;
+            # the weak directions (less gradient energy than min_texture) are held at
+            # the prior by a Tikhonov term (not damped towards the current estimate,
+            # whose fixed point would be wherever the noise leads them): a blank sky
+            # fixes no roll, the well-determined directions stay unbiased
+            status = _gn_level(imgs[lev], t, gx, gy, mask, a, fx, fy, cx, cy, self.huber,
+                               self.iterations[self.levels - 1 - lev],
+                               (self.tolerance / fx) ** 2, self.min_texture, st, hmat, bvec)
+            self.iterations_used += int(st[5])
+            n, se, sw, inl = int(st[1]), st[2], st[3], int(st[4])
+            if status == GN_LITTLE_OVERLAP:
+                return RegistrationResult(False, 'little_overlap', overlap=overlap)
+            if status == GN_SINGULAR:
+                return RegistrationResult(False, 'low_texture', overlap=overlap)
+            if status == GN_DIVERGED:
+                return RegistrationResult(False, 'diverged', overlap=overlap)
+            if lev == self.finest:
                 ev = np.linalg.eigvalsh(hmat[:3, :3])
                 texture = float(ev[self.texture_rank]) / (max(n, 1) * fx * fx)
                 inl_frac = inl / max(n, 1)
@@ -400,11 +602,14 @@ def warm_up():
     mark_birth(wsum, birth, np.arange(8, dtype=np.int64), np.arange(16, dtype=np.int64), 0)
     xs = np.zeros((1, 2, 2))
     out = np.empty((2, 2), np.float32)
-    valid = np.empty((2, 2), np.float32)
+    newest = np.empty((2, 2), np.int32)
     for cyl in (False, True):
-        _render_canvas(acc, wsum, birth, 0, np.eye(3), xs, xs, cyl, out, valid)
+        _render_canvas(acc, wsum, birth, np.eye(3), xs, xs, cyl, out, newest)
     _grey(np.zeros((2, 2, 3), np.uint8), out)
+    fast_atan2(1.0, 1.0)
     img = np.zeros((4, 4), np.float32)
     g = np.zeros((4, 4), np.float32)
     _gn_accumulate(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5,
                    0.0, 1.0, np.empty((4, 4)), np.empty(4))
+    _gn_level(img, img, g, g, np.ones((4, 4), np.uint8), np.eye(3), 1.0, 1.0, 1.5, 1.5, 1.0,
+              1, 1e-10, 4.0, np.zeros(6), np.empty((4, 4)), np.empty(4))
