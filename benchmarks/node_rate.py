@@ -19,6 +19,7 @@ on an exact grid and sensor-data QoS.
 import argparse
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -34,13 +35,22 @@ BIN = os.path.dirname(sys.executable)
 CGROUP_CPU = '/sys/fs/cgroup/cpu'
 
 PUBLISHER = r'''
-import sys, time, numpy as np, rclpy
+import struct, sys, time, numpy as np, rclpy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu
 from orientrack_ros.io.synth import SynthConfig, imu_samples
-rate, seconds, stamps = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
-# (synth goes up to 2 kHz: faster rates reuse its samples, the stamps keep the rate)
+rate, seconds, stamps, save = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+# synth goes up to 2 kHz: faster rates interpolate its samples in time, so that gyro and
+# accelerometer describe the same motion at every rate (reusing 2 kHz samples at 5 kHz
+# stamps would run the motion 2.5 times faster than the gyro says: a wrong-units stream)
+n = int(rate * seconds)
 d = imu_samples(SynthConfig(duration=min(seconds + 2, 3600), imu_rate=min(rate, 2000.0),
                             seed=0))
+if rate > 2000.0:
+    ts_src = np.arange(d['gyro'].shape[0]) / 2000.0
+    ts_dst = np.arange(n) / rate
+    d = {k: np.stack([np.interp(ts_dst, ts_src, d[k][:, j]) for j in range(3)], axis=1)
+         for k in ('gyro', 'accel')}
 nd = d['gyro'].shape[0]
 rclpy.init()
 node = rclpy.create_node('rate_publisher')
@@ -49,29 +59,38 @@ end = time.time() + 30
 while pub.get_subscription_count() < 1 and time.time() < end:
     time.sleep(0.05)
 time.sleep(1.0)
-n = int(rate * seconds)
-t0 = time.perf_counter()
-t0w = float(int(time.time()) + 1)
+# serialized once; each sample patches the stamp and the six values in (a Python message
+# object per sample would make this process, not the node, the bottleneck past 2 kHz)
 msg = Imu()
 msg.header.frame_id = 'imu_link'
+buf = bytearray(serialize_message(msg))
+start = 4 + ((12 + len(b'imu_link') + 1 + 7) & ~7)
+GYRO, ACCEL = start + 13 * 8, start + 25 * 8
+gyro, accel = d['gyro'].tolist(), d['accel'].tolist()
+pack_stamp, pack3 = struct.Struct('<iI').pack_into, struct.Struct('<3d').pack_into
+sent_stamps = np.empty(n)
+t0 = time.perf_counter()
+t0w = time.time()   # grid stamps: the schedule itself (lateness shows as latency)
 for k in range(n):
     target = t0 + k / rate
     while True:
         now = time.perf_counter()
         if now >= target:
             break
-        if target - now > 0.0005:
-            time.sleep(target - now - 0.0003)
+        if target - now > 0.00015:   # sleep when it can (the rest: a short busy wait)
+            time.sleep(target - now - 0.0001)
     # 'publish': the driver stamps at publish time (jitter, late samples catching up);
     # 'grid': exact multiples of the period (a hardware-timed sensor)
     ts = time.time() if stamps == 'publish' else t0w + k / rate
     ns = int(round(ts * 1e9))
-    msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
-    g, a = d['gyro'][k % nd], d['accel'][k % nd]
-    msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z = g.tolist()
-    msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z = a.tolist()
-    pub.publish(msg)
+    pack_stamp(buf, 4, ns // 1_000_000_000, ns % 1_000_000_000)
+    pack3(buf, GYRO, *gyro[k % nd])
+    pack3(buf, ACCEL, *accel[k % nd])
+    pub.publish(bytes(buf))
+    sent_stamps[k] = ns * 1e-9
 print(f'sent {n} in {time.perf_counter() - t0:.2f} s', flush=True)
+if save:
+    np.save(save, sent_stamps)
 time.sleep(1.0)
 node.destroy_node()
 rclpy.shutdown()
@@ -169,11 +188,29 @@ def thread_cpu(pid):
     return out
 
 
+def main_thread_waits(pid):
+    """(s on the CPU, s runnable but waiting for a CPU, s total) of a process's main thread."""
+    try:
+        with open(f'/proc/{pid}/task/{pid}/schedstat') as f:
+            run, wait, _ = (int(x) for x in f.read().split())
+    except OSError:
+        return 0.0, 0.0, time.monotonic()
+    return run * 1e-9, wait * 1e-9, time.monotonic()
+
+
 def cpu_seconds(pid):
     """User + system CPU seconds of a process (all its threads) so far."""
     with open(f'/proc/{pid}/stat') as f:
         fields = f.read().rsplit(')', 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def LISTENER_QOS():
+    """QoS of this benchmark's imu/data subscription (ORIENTRACK_BENCH_LISTENER=best_effort)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    be = os.environ.get('ORIENTRACK_BENCH_LISTENER') == 'best_effort'
+    return QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT if be
+                      else ReliabilityPolicy.RELIABLE)
 
 
 def run(args, quota):
@@ -201,19 +238,31 @@ def run(args, quota):
 
         stamps = []
 
-        def on_imu(m):
-            st = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
-            lat.append(time.time() - st)
-            stamps.append(st)
-        node.create_subscription(Imu, 'imu/data', on_imu, 100)
+        stamp_of = struct.Struct('<iI').unpack_from
+
+        def on_imu(raw):
+            # serialized, only the stamp read, and every queued message taken per wake-up:
+            # this listener must stay light at 5 kHz, it shares the cores with the node
+            now = time.time()
+            while raw is not None:
+                sec, nsec = stamp_of(raw, 4)
+                st = sec + nsec * 1e-9
+                lat.append(now - st)
+                stamps.append(st)
+                with sub.handle:
+                    got = sub.handle.take_message(Imu, True)
+                raw = got[0] if got is not None else None
+        sub = node.create_subscription(Imu, 'imu/data', on_imu, LISTENER_QOS(), raw=True)
         diags = collect_diagnostics(node)
         end = time.time() + 60
         while not diags and time.time() < end:
             rclpy.spin_once(node, timeout_sec=0.1)
         cpu0 = cpu_seconds(node_p.pid)
         threads0 = thread_cpu(node_p.pid)
+        sched0 = main_thread_waits(node_p.pid)
         pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
-                                  str(args.seconds), args.stamps], stdout=subprocess.PIPE,
+                                  str(args.seconds), args.stamps,
+                                  args.save_sent_stamps or ''], stdout=subprocess.PIPE,
                                  text=True)
         overload = 0    # /diagnostics reports saying WARN "input faster than ..."
         seen = None
@@ -228,6 +277,7 @@ def run(args, quota):
             rclpy.spin_once(node, timeout_sec=0.05)
         cpu = cpu_seconds(node_p.pid) - cpu0
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu(node_p.pid).items()}
+        sched = [b - a for a, b in zip(sched0, main_thread_waits(node_p.pid))]
         sent = pub_p.stdout.read().strip()
         vals = next((v for name, v in diags.items() if 'orientation filter' in name), {})
         status = next((v.get('_message', '') for name, v in diags.items()
@@ -269,6 +319,8 @@ def run(args, quota):
           f'received sample; by thread: ' + ', '.join(
               f'{k} {v / max(received, 1) * 1e6:.0f}' for k, v in sorted(
                   threads.items(), key=lambda kv: -kv[1]) if v > 0.005))
+    print(f'node main thread: on a CPU {sched[0]:.2f} s, runnable but waiting for one '
+          f'{sched[1]:.2f} s, asleep {sched[2] - sched[0] - sched[1]:.2f} s of {sched[2]:.1f} s')
     if quota is not None:
         n, s = quota.throttled()
         print(f'cgroup: {args.cpu_quota * 100:.0f} % of a core in {args.cpu_period_ms} ms '
@@ -295,6 +347,8 @@ def main():
                     help='run the node under cProfile, write its profile to FILE')
     ap.add_argument('--save-stamps', metavar='FILE.npy',
                     help='save the stamps of the imu/data outputs received (numpy)')
+    ap.add_argument('--save-sent-stamps', metavar='FILE.npy',
+                    help="save the stamps of every message the publisher sent (numpy)")
     ap.add_argument('--node-log', metavar='FILE', help="write the node's output to FILE")
     ap.add_argument('--node-param', action='append', default=[], metavar='-p NAME:=VALUE',
                     type=lambda s: f'{s}', help='extra ukf_node parameter, as NAME:=VALUE')

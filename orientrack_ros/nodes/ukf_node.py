@@ -60,6 +60,43 @@ UKF_PARAMS = {
 REINIT_PARAMS = {'estimate_bias', 'init_duration'}
 
 
+def world_covariances(q, p_body, idx):
+    """``R p R^T`` for the steps ``idx``: orientation covariances about the world axes.
+
+    :param q: (N, 4) orientations (x, y, z, w).  :param p_body: (N, 3, 3) body-axes
+        covariances.  :returns: a list of 9-element rows (row-major 3x3), one per index.
+
+    A few steps (the usual batch at 1 kHz): plain floats, which cost less than the numpy
+    calls; more: vectorised.
+    """
+    if len(idx) > 8:
+        sel = np.asarray(idx)
+        R = quat.to_matrix(q[sel])
+        return (R @ p_body[sel] @ np.swapaxes(R, -1, -2)).reshape(-1, 9).tolist()
+    out = []
+    for k in idx:
+        x, y, z, w = q[k].tolist()
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = p_body[k].tolist()
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+        r10, r11, r12 = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+        r20, r21, r22 = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+        m00 = r00 * p00 + r01 * p10 + r02 * p20
+        m01 = r00 * p01 + r01 * p11 + r02 * p21
+        m02 = r00 * p02 + r01 * p12 + r02 * p22
+        m10 = r10 * p00 + r11 * p10 + r12 * p20
+        m11 = r10 * p01 + r11 * p11 + r12 * p21
+        m12 = r10 * p02 + r11 * p12 + r12 * p22
+        m20 = r20 * p00 + r21 * p10 + r22 * p20
+        m21 = r20 * p01 + r21 * p11 + r22 * p21
+        m22 = r20 * p02 + r21 * p12 + r22 * p22
+        out.append([m00 * r00 + m01 * r01 + m02 * r02, m00 * r10 + m01 * r11 + m02 * r12,
+                    m00 * r20 + m01 * r21 + m02 * r22, m10 * r00 + m11 * r01 + m12 * r02,
+                    m10 * r10 + m11 * r11 + m12 * r12, m10 * r20 + m11 * r21 + m12 * r22,
+                    m20 * r00 + m21 * r01 + m22 * r02, m20 * r10 + m21 * r11 + m22 * r12,
+                    m20 * r20 + m21 * r21 + m22 * r22])
+    return out
+
+
 class UkfNode(Node):
     """Quaternion UKF over sensor_msgs/Imu.
 
@@ -370,22 +407,26 @@ class UkfNode(Node):
         """Filter accepted samples without a reset between them; publish; count gaps."""
         if not stamps:
             return
-        t = np.array(stamps)
-        g = np.array(gyro)
-        a = np.array(accel)
         prev = self._run_last_stamp
-        self._track_gaps(np.diff(t, prepend=t[0] if prev is None else prev))
-        # (per-batch input checks, e.g. units, belong here: t, g, a of accepted samples)
-        if not self.filter.initialised:
+        # stamp steps as Python floats: a batch is usually one or a few samples, where
+        # every numpy call costs more than the arithmetic
+        steps = [stamps[0] - (stamps[0] if prev is None else prev)]
+        steps += [b - a for a, b in zip(stamps, stamps[1:])]
+        self._track_gaps(steps)
+        if self.filter.initialised:
+            dts, g, a = np.array(steps), np.array(gyro), np.array(accel)
+            self._run_last_stamp = stamps[-1]
+        else:
+            t, g, a = np.array(stamps), np.array(gyro), np.array(accel)
             start = self._initialise_from(t, g, a)
             if start is None:
-                self._run_last_stamp = t[-1]
+                self._run_last_stamp = stamps[-1]
                 return
             t, g, a, msgs = t[start:], g[start:], a[start:], msgs[start:]
             if t.shape[0] == 0:
                 return
-        dts = np.diff(t, prepend=self._run_last_stamp)
-        self._run_last_stamp = t[-1]
+            dts = np.diff(t, prepend=self._run_last_stamp)
+            self._run_last_stamp = float(t[-1])
         dts, g, a, last = self._merge_if_behind(dts, g, a)
         q, p_body, flags = self._run_filter(dts, g, a)
         self._count_flags(flags)
@@ -466,10 +507,10 @@ class UkfNode(Node):
         return j + 1 - (t_all.shape[0] - t.shape[0])
 
     def _track_gaps(self, dts):
-        """Infer samples lost before the node (DDS, driver) from stamp gaps."""
+        """Infer samples lost before the node (DDS, driver) from stamp gaps (s, a list)."""
         add = self.gaps.add
         lost = 0
-        for dt in dts.tolist():
+        for dt in dts:
             if dt > 0.0:
                 lost += add(dt)
         if lost:
@@ -479,9 +520,22 @@ class UkfNode(Node):
                 throttle_duration_sec=5.0)
 
     def _count_flags(self, flags):
-        if flags.shape[0] == 0:
+        n = flags.shape[0]
+        if n == 0:
             return
         fc = self.flag_counts
+        bits = int(flags[0]) if n == 1 else int(np.bitwise_or.reduce(flags))
+        if not bits & (K.F_FROZEN | K.F_COV_REPAIRED):   # the usual case: no warning
+            if n == 1:
+                fc['accel_gated'] += bool(bits & K.F_ACCEL_GATED)
+                fc['rest'] += bool(bits & K.F_REST)
+            else:
+                if bits & K.F_ACCEL_GATED:
+                    fc['accel_gated'] += int(np.count_nonzero(flags & K.F_ACCEL_GATED))
+                if bits & K.F_REST:
+                    fc['rest'] += int(np.count_nonzero(flags & K.F_REST))
+            self._prev_flags = int(flags[-1])
+            return
         fc['accel_gated'] += int(np.count_nonzero(flags & K.F_ACCEL_GATED))
         fc['rest'] += int(np.count_nonzero(flags & K.F_REST))
         frozen = (flags & K.F_FROZEN) != 0
@@ -511,30 +565,35 @@ class UkfNode(Node):
         every = self.publish_every
         first = (every - 1 - self._out_count) % every
         self._out_count += n
-        idx = np.arange(first, n, every)
-        if 0 < self.max_outputs < idx.shape[0]:
-            keep = np.unique(np.round(np.linspace(0, idx.shape[0] - 1,
-                                                  self.max_outputs)).astype(int))
-            self.load['outputs_thinned'] += idx.shape[0] - keep.shape[0]
-            self._overload_seen += 1
-            idx = idx[keep]
-        if idx.shape[0] == 0:
+        if every == 1 and not 0 < self.max_outputs < n:
+            idx = range(n)
+        else:
+            idx = np.arange(first, n, every)
+            if 0 < self.max_outputs < idx.shape[0]:
+                keep = np.unique(np.round(np.linspace(0, idx.shape[0] - 1,
+                                                      self.max_outputs)).astype(int))
+                self.load['outputs_thinned'] += idx.shape[0] - keep.shape[0]
+                self._overload_seen += 1
+                idx = idx[keep]
+            idx = idx.tolist()
+        if not idx:
             return
-        qs = q[idx]
-        R = quat.to_matrix(qs)
-        cov = (R @ p_body[idx] @ np.swapaxes(R, -1, -2)).reshape(-1, 9)
-        b = self.filter.b.tolist()
+        covs = world_covariances(q, p_body, idx)
+        b0, b1, b2 = self.filter.b.tolist()[:3]
         make_q = self._out_q.make
-        for j, k in enumerate(idx.tolist()):
+        pub_imu, pub_q, add_latency = self.pub_imu.publish, self.pub_q.publish, self.latency.add
+        imu_cdr_with, perf_counter = conv.imu_cdr_with, time.perf_counter
+        qs = q.tolist()
+        for j, k in enumerate(idx):
             raw, start, sec, nsec, gx, gy, gz, acc = msgs[k if last is None else int(last[k])]
-            self.pub_imu.publish(conv.imu_cdr_with(raw, start, qs[j], cov[j],
-                                                   (gx - b[0], gy - b[1], gz - b[2]), acc))
-            self.pub_q.publish(make_q(sec, nsec, qs[j]))
+            pub_imu(imu_cdr_with(raw, start, qs[k], covs[j], (gx - b0, gy - b1, gz - b2), acc))
+            pub_q(make_q(sec, nsec, qs[k]))
             if self.pub_rpy is not None:
                 self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
-                                                   self.world_frame, quat.to_euler(qs[j])))
-            self.latency.add(time.perf_counter() - t_in)
-        self.published += idx.shape[0]
+                                                   self.world_frame,
+                                                   quat.to_euler(np.array(qs[k]))))
+            add_latency(perf_counter() - t_in)
+        self.published += len(idx)
 
     def on_shutdown(self):
         """Stop a kernel compilation still running; the filter state is not persisted."""
