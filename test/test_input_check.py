@@ -69,6 +69,35 @@ def test_no_finding_on_correct_synthetic_streams(seed):
     assert c.gyro_factor == pytest.approx(1.0, rel=0.15)
 
 
+def at_rate(d, rate):
+    """The synthetic stream resampled in time to ``rate`` Hz (same motion)."""
+    t = np.arange(0.0, d['t'][-1], 1.0 / rate)
+    return t, *(np.stack([np.interp(t, d['t'], d[k][:, j]) for j in range(3)], axis=1)
+                for k in ('gyro', 'accel'))
+
+
+@pytest.mark.parametrize('batch', [1, 150, 1000])
+def test_no_gyro_scale_finding_on_correct_5_khz_input_in_large_batches(batch):
+    # the node at 5 kHz, overloaded, feeds the check up to hundreds of samples at once:
+    # correct data must give no finding however it is batched
+    d = imu_samples(SynthConfig(duration=30.0, imu_rate=2000.0, seed=0))
+    t, g, a = at_rate(d, 5000.0)
+    seen, c = findings_seen(t, g, a, every=batch)
+    assert seen == {}
+    assert c.gyro_factor == pytest.approx(1.0, rel=0.15)
+
+
+def test_2_khz_samples_stamped_at_5_khz_are_a_gyro_scale_finding():
+    # what node_rate's publisher did at 5 kHz before it resampled (2 kHz synthetic
+    # samples reused with 5 kHz stamps: the motion runs 2.5 times faster than the gyro
+    # says): the check is right to name that stream 'gyro_scale 2.5 would fix it'
+    d = imu_samples(SynthConfig(duration=60.0, imu_rate=2000.0, seed=0))
+    t = np.arange(d['t'].shape[0]) / 5000.0   # 24 s of stamps
+    seen, c = findings_seen(t, d['gyro'], d['accel'], every=150)
+    assert list(seen) == ['gyro_scale']
+    assert 1.0 / c.gyro_factor == pytest.approx(2.5, rel=0.1)
+
+
 def real_streams():
     """(name, t, gyro, accel) of the real recordings, as the importers write them."""
     from orientrack_ros.core.calibration import ImuCalibration

@@ -267,3 +267,35 @@ def test_gap_counter_counts_lost_samples_not_late_ones():
     keep = np.sort(rng.choice(frames.size, 900, replace=False))
     missing = count_gaps(frames[keep], quantile=0.1, hold=3, window=100)
     assert abs(missing - (keep[-1] - keep[0] + 1 - keep.size)) <= 0.05 * 2100
+
+
+def test_gap_counter_gives_back_long_late_runs_at_5_khz():
+    # a 5 kHz driver stamping at publish time on a busy machine: every 0.04-0.6 s it
+    # stalls 5-50 ms (up to 250 samples, longer than the two blocks a loss is confirmed
+    # over), then catches up publishing every 15 us; none is lost, so whatever such a
+    # run added while it looked like a loss must be given back
+    rng = np.random.default_rng(3)
+    p, n = 2e-4, 100000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 5e-6, n))
+    k = 0
+    while True:
+        k += int(rng.integers(200, 3000))
+        if k >= n:
+            break
+        late = sched[k] + rng.uniform(5e-3, 5e-2)
+        while k < n and late > sched[k]:
+            st[k], late, k = late, late + 1.5e-5, k + 1
+    assert count_gaps(st) == 0
+    # the same with runs of 5-150 samples lost: within 2 % of the real loss
+    keep = np.ones(n, bool)
+    k = 0
+    while True:
+        k += int(rng.integers(100, 500))
+        if k >= n - 200:
+            break
+        m = int(rng.integers(5, 150))
+        keep[k:k + m] = False
+        k += m
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real

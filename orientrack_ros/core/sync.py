@@ -120,7 +120,11 @@ class GapCounter:
         self._cur = None       # floor of the current block
         self._recent = collections.deque(maxlen=self.hold)   # the last steps
         self._estimates = collections.deque(maxlen=3)
+        self._changes = collections.deque(maxlen=3)   # estimates far from a settled period
         self._stable = False   # three period estimates in a row within 1 %: count
+        # ... and a quarter of the window seen: the first steps of a stream stamped at
+        # publish time can all be a catch-up burst (steps of the publish cost, not the period)
+        self._settle = max(32, int(window) // 4)
         self._in_block = 0
 
     def _lost_since_ref(self, floor):
@@ -171,7 +175,14 @@ class GapCounter:
                         if n >= self.block:
                             self._fits.append((floor[1] - self._ref[0]) / n)
                         self._ref = floor[1:]
-                    elif lost < 0:              # the reference was a late sample
+                    elif lost < 0:
+                        # the reference was a late sample: a driver that stamps at publish
+                        # time and stalled (a run of late samples longer than two blocks
+                        # looks like a loss until the samples are back on schedule); what
+                        # its lateness added to the count is given back
+                        back = min(-lost, self.confirmed)
+                        self.confirmed -= back
+                        confirmed -= back
                         self._ref = floor[1:]
                 self._prev, self._cur, self._in_block = self._cur, None, 0
         self._steps.append(float(dt))
@@ -180,7 +191,7 @@ class GapCounter:
                 or (self._n < 1024 and self._n % 32 == 0)):
             self._estimate_period()
             self._estimates.append(self.period)
-            if (not self._stable and self._n >= 32 and len(self._estimates) == 3
+            if (not self._stable and self._n >= self._settle and len(self._estimates) == 3
                     and max(self._estimates) < 1.01 * min(self._estimates)):
                 self._stable = True
         return confirmed
@@ -199,13 +210,20 @@ class GapCounter:
         # (the period is at most the mean step, and at least a quarter of it unless
         # three samples in four are lost: catch-up steps are far shorter)
         mean = float(steps.mean())
+        # the lower bound also from all the steps so far: a catch-up burst can fill the
+        # window, never the whole history
+        lo = 0.25 * max(mean, self._t / max(self._n, 1))
         best = []
-        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.6, 12))):
-            if not 0.25 * mean <= c <= 1.05 * mean:
+        # (quantiles up to 0.95: at 5 kHz stamped at publish time most steps can be
+        # catch-up steps, the one-period steps a minority above them)
+        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.95, 24))):
+            if not lo <= c <= 1.05 * mean:
                 continue
             near = steps[(steps >= 0.5 * c) & (steps <= 1.5 * c)]
             c = float(np.median(near)) if near.size else float(c)
-            if not 0.25 * mean <= c <= 1.05 * mean:
+            near = steps[np.abs(steps - c) <= 0.03 * c]   # the cluster itself
+            c = float(np.median(near)) if near.size else c
+            if not lo <= c <= 1.05 * mean:
                 continue
             r = steps[steps >= 0.5 * c] / c
             if r.size < 0.2 * steps.size:
@@ -219,6 +237,15 @@ class GapCounter:
         if p <= 0:
             return
         cur = self.period
+        if self._stable and abs(p / cur - 1) > 0.02:
+            # counting with a settled period: a stall and its catch-up burst can fill the
+            # window with steps of another length for a while; a new period must hold
+            # over three estimates in a row
+            self._changes.append(p)
+            if (len(self._changes) < 3
+                    or max(self._changes) > 1.02 * min(self._changes)):
+                return
+        self._changes.clear()
         if cur is not None:
             ratio = cur / p
             if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.1:
@@ -227,7 +254,10 @@ class GapCounter:
                 return
         if len(self._fits) >= 3:     # the floor samples' period: exact, unbiased by
             fit = float(np.median(np.fromiter(self._fits, float)))   # catch-up steps
-            if cur is None or abs(fit / cur - 1) < 0.1:
+            # the fits measure spans in units of the current period, so they confirm
+            # whatever period they started from: checked against the steps themselves
+            if abs(fit / p - 1) < 0.05:
                 self.period = fit
                 return
+            self._fits.clear()
         self.period = p
