@@ -188,14 +188,24 @@ def thread_cpu(pid):
     return out
 
 
-def main_thread_waits(pid):
-    """(s on the CPU, s runnable but waiting for a CPU, s total) of a process's main thread."""
-    try:
-        with open(f'/proc/{pid}/task/{pid}/schedstat') as f:
-            run, wait, _ = (int(x) for x in f.read().split())
-    except OSError:
-        return 0.0, 0.0, time.monotonic()
-    return run * 1e-9, wait * 1e-9, time.monotonic()
+def thread_waits(pid):
+    """{thread id: (s on a CPU, s runnable but waiting for a CPU)} of a process's threads."""
+    out = {}
+    for tid in os.listdir(f'/proc/{pid}/task'):
+        try:
+            with open(f'/proc/{pid}/task/{tid}/schedstat') as f:
+                run, wait, _ = (int(x) for x in f.read().split())
+        except OSError:
+            continue
+        out[tid] = (run * 1e-9, wait * 1e-9)
+    return out
+
+
+def busiest_thread_waits(before, after):
+    """(s on a CPU, s waiting for one) over a run of the thread that ran the most."""
+    deltas = [(b[0] - before.get(t, (0.0, 0.0))[0], b[1] - before.get(t, (0.0, 0.0))[1])
+              for t, b in after.items()]
+    return max(deltas, default=(0.0, 0.0))
 
 
 def cpu_seconds(pid):
@@ -259,7 +269,7 @@ def run(args, quota):
             rclpy.spin_once(node, timeout_sec=0.1)
         cpu0 = cpu_seconds(node_p.pid)
         threads0 = thread_cpu(node_p.pid)
-        sched0 = main_thread_waits(node_p.pid)
+        sched0, wall0 = thread_waits(node_p.pid), time.monotonic()
         pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
                                   str(args.seconds), args.stamps,
                                   args.save_sent_stamps or ''], stdout=subprocess.PIPE,
@@ -277,7 +287,8 @@ def run(args, quota):
             rclpy.spin_once(node, timeout_sec=0.05)
         cpu = cpu_seconds(node_p.pid) - cpu0
         threads = {k: v - threads0.get(k, 0.0) for k, v in thread_cpu(node_p.pid).items()}
-        sched = [b - a for a, b in zip(sched0, main_thread_waits(node_p.pid))]
+        sched = busiest_thread_waits(sched0, thread_waits(node_p.pid))
+        wall = time.monotonic() - wall0
         sent = pub_p.stdout.read().strip()
         vals = next((v for name, v in diags.items() if 'orientation filter' in name), {})
         status = next((v.get('_message', '') for name, v in diags.items()
@@ -319,8 +330,8 @@ def run(args, quota):
           f'received sample; by thread: ' + ', '.join(
               f'{k} {v / max(received, 1) * 1e6:.0f}' for k, v in sorted(
                   threads.items(), key=lambda kv: -kv[1]) if v > 0.005))
-    print(f'node main thread: on a CPU {sched[0]:.2f} s, runnable but waiting for one '
-          f'{sched[1]:.2f} s, asleep {sched[2] - sched[0] - sched[1]:.2f} s of {sched[2]:.1f} s')
+    print(f'node busiest thread: on a CPU {sched[0]:.2f} s, runnable but waiting for one '
+          f'{sched[1]:.2f} s (other processes had the cores), of {wall:.1f} s')
     if quota is not None:
         n, s = quota.throttled()
         print(f'cgroup: {args.cpu_quota * 100:.0f} % of a core in {args.cpu_period_ms} ms '

@@ -186,19 +186,43 @@ class AdaptiveSubscription:
     MODES = ('auto', 'reliable', 'best_effort')
 
     def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25,
-                 raw=False):
+                 raw=False, hidden=False):
+        """Subscribe; ``hidden``: keep the subscription out of the executors.
+
+        A hidden subscription is the node's (its graph entry, QoS events), but no executor
+        waits on it or calls ``callback``: the node takes its messages itself, e.g. with
+        :class:`InputThread`. Destroy it with :meth:`destroy`.
+        """
         from . import qos
         if mode not in self.MODES:
             raise SystemExit(f'reliability must be one of {self.MODES}, got {mode!r}')
         self._node, self._type, self._topic, self._cb = node, msg_type, topic, callback
-        self._depth, self.mode, self._raw = depth, mode, raw
+        self._depth, self.mode, self._raw, self.hidden = depth, mode, raw, hidden
         self._qos = qos
         self.current = 'best_effort' if mode == 'auto' else mode
-        self.sub = node.create_subscription(msg_type, topic, callback,
-                                            qos.sensor_input(self.current, depth), raw=raw)
+        self.sub = self._create(self.current)
         self.topic_name = self.sub.topic_name
         if mode == 'auto':
             self._timer = steady_timer(node, period, self._check)
+
+    def _create(self, reliability):
+        sub = self._node.create_subscription(self._type, self._topic, self._cb,
+                                             self._qos.sensor_input(reliability, self._depth),
+                                             raw=self._raw)
+        if self.hidden:   # before any executor sees it (they look when they next wait)
+            self._node._subscriptions.remove(sub)
+        return sub
+
+    def _destroy(self, sub):
+        if self.hidden:   # the node destroys it with its QoS event handlers
+            self._node._subscriptions.append(sub)
+        self._node.destroy_subscription(sub)
+
+    def destroy(self):
+        """Destroy the subscription (a reader still inside its handle finishes first)."""
+        if self.mode == 'auto':
+            self._node.destroy_timer(self._timer)
+        self._destroy(self.sub)
 
     def describe(self):
         """Describe the current QoS for logs."""
@@ -213,14 +237,78 @@ class AdaptiveSubscription:
         want = ('reliable' if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                                   for i in infos) else 'best_effort')
         if want != self.current:
-            self._node.destroy_subscription(self.sub)
+            self._destroy(self.sub)
             self.current = want
-            self.sub = self._node.create_subscription(
-                self._type, self._topic, self._cb, self._qos.sensor_input(want, self._depth),
-                raw=self._raw)
+            self.sub = self._create(want)
             self._node.get_logger().info(
                 f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
                 f'subscription now {self.describe()}')
+
+
+class InputThread:
+    """A thread of its own that waits on a (hidden) :class:`AdaptiveSubscription`.
+
+    Each wake-up takes every message queued (up to ``limit``) and hands the list to
+    ``handle(messages, t_in)`` (``t_in``: ``time.perf_counter()`` at the wake-up).
+    No executor is involved: an executor handles one message per wake-up and costs
+    tens of microseconds each (measured in ``benchmarks/node_rate.py``), which past
+    1 kHz is most of a node's time. The node's timers and services stay in its
+    executor; ``handle`` runs in this thread, so what it shares with them needs a lock.
+    """
+
+    def __init__(self, node, adaptive, msg_type, handle, limit, name='input'):
+        import threading
+        self._node, self._adaptive, self._type = node, adaptive, msg_type
+        self._handle, self._limit = handle, int(limit)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self):
+        """Start waiting."""
+        self._thread.start()
+
+    def stop(self, timeout=5.0):
+        """Stop and join (the wait times out every 0.1 s)."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    def _run(self):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        ctx = self._node.context
+        ws, ws_sub = None, None
+        msg_type, limit, stop = self._type, self._limit, self._stop
+        while not stop.is_set():
+            sub = self._adaptive.sub     # replaced when the reliability switches
+            batch = []
+            try:
+                with ctx.handle, sub.handle:
+                    if ws_sub is not sub:
+                        ws, ws_sub = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, ctx.handle), sub
+                    ws.clear_entities()
+                    ws.add_subscription(sub.handle)
+                    ws.wait(100_000_000)
+                    t_in = time.perf_counter()
+                    take = sub.handle.take_message
+                    while len(batch) < limit:
+                        got = take(msg_type, True)
+                        if got is None:
+                            break
+                        batch.append(got[0])
+            except Exception:  # noqa: BLE001 - the subscription or context is gone
+                if not ctx.ok() or stop.is_set():
+                    return
+                time.sleep(0.01)   # a subscription being replaced: take the new one
+                continue
+            if batch:
+                try:
+                    self._handle(batch, t_in)
+                except Exception as e:  # noqa: BLE001 - keep taking input; say why
+                    if not ctx.ok() or stop.is_set():
+                        return
+                    self._node.get_logger().error(
+                        f'input handler failed: {type(e).__name__}: {e}',
+                        throttle_duration_sec=5.0)
 
 
 def on_time_jump_back(node, threshold, callback):

@@ -1,6 +1,8 @@
 """ukf_node: raw IMU (``imu/data_raw``) in, orientation (``imu/data``, ``orientation``) out."""
 
 import math
+import os
+import threading
 import time
 from dataclasses import fields
 
@@ -21,8 +23,8 @@ from ..core.sync import GapCounter
 from ..core.ukf import OrientationUKF, UKFParams, initial_state
 from . import conversions as conv
 from . import qos
-from .common import (AdaptiveSubscription, DropCounter, LatencyStats, RateWindow,
-                     on_time_jump_back, run_node, steady_timer)
+from .common import (AdaptiveSubscription, DropCounter, InputThread, LatencyStats,
+                     RateWindow, on_time_jump_back, run_node, steady_timer)
 from .params import declare, log_effective, result
 
 #: UKF parameters: description, range
@@ -108,8 +110,11 @@ class UkfNode(Node):
 
     NODE_NAME = 'ukf_node'
 
+    _input = None   # the InputThread
+
     def __init__(self, **kwargs):
         super().__init__(self.NODE_NAME, **kwargs)
+        self._lock = threading.RLock()   # filter state: input thread vs executor callbacks
         defaults = UKFParams()
         for name, (desc, lo, hi) in UKF_PARAMS.items():
             declare(self, name, getattr(defaults, name), desc, lo, hi)
@@ -185,19 +190,27 @@ class UkfNode(Node):
         self.pub_rpy = (self.create_publisher(Vector3Stamped, 'rpy', qos.OUTPUT)
                         if self.publish_rpy else None)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', qos.DIAGNOSTICS)
-        # serialized messages in and out: no Python message objects per sample
+        # serialized messages in and out: no Python message objects per sample. The input
+        # is taken by a thread of its own, every queued message per wake-up (the executor
+        # keeps the timers, services and parameters); ORIENTRACK_UKF_INPUT_THREAD=0: the
+        # executor calls _on_imu instead
+        threaded = os.environ.get('ORIENTRACK_UKF_INPUT_THREAD', '1') != '0'
         self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
-                                        reliability, raw=True)
+                                        reliability, raw=True, hidden=threaded)
+        self._input = (InputThread(self, self.sub, Imu, self._on_batch, 4 * depth,
+                                   name='ukf_input') if threaded else None)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._clock_jump = None   # set by the clock jump callback, handled before the next sample
         self._jump_handle = on_time_jump_back(self, self.jump_back, self._on_clock_jump)
         self.timer = steady_timer(self, diag_period, self._publish_diagnostics)
-        self._handover_timer = steady_timer(self, 0.05, self._check_handover)
+        self._handover_timer = steady_timer(self, 0.05, self._check_handover_timer)
         self._out_q = conv.QuaternionStampedCdr(self.world_frame)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
             'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'input_reliability',
             'input_depth', 'diagnostics_period', 'publish_every', 'max_outputs_per_batch'])
+        if self._input is not None:
+            self._input.start()
         self.get_logger().info(
             f'subscribed {self.sub.topic_name} ({self.sub.describe()}); publishing '
             f'{self.pub_imu.topic_name}, {self.pub_q.topic_name} ({qos.describe(qos.OUTPUT)}); '
@@ -205,6 +218,10 @@ class UkfNode(Node):
                if self.filter.implementation == 'numba' else
                f'filtering with the numpy reference while the compiled kernel is prepared '
                f'in the background ({cache_dir_note()})'))
+
+    def _check_handover_timer(self):
+        with self._lock:
+            self._check_handover()
 
     def _check_handover(self):
         """Switch to the compiled kernel once it is loaded (state kept, same numbers)."""
@@ -244,6 +261,10 @@ class UkfNode(Node):
         return result(True)
 
     def _apply_params(self, params):
+        with self._lock:
+            self._apply_params_locked(params)
+
+    def _apply_params_locked(self, params):
         names = {p.name for p in params}
         for p in params:
             if p.name == 'world_frame':
@@ -288,7 +309,8 @@ class UkfNode(Node):
         self.get_logger().warning(f'filter reset: {why}')
 
     def _on_reset(self, request, response):
-        self._reset('~/reset service called')
+        with self._lock:
+            self._reset('~/reset service called')
         response.success = True
         response.message = 'filter reset; re-initialising from the next samples'
         return response
@@ -297,7 +319,7 @@ class UkfNode(Node):
         self._clock_jump = seconds
 
     def _on_imu(self, msg):
-        """Take this (serialized) message and every one queued behind it; filter the batch."""
+        """Executor callback (no input thread): take this message and every one queued."""
         t_in = time.perf_counter()
         batch = [msg]
         sub = self.sub.sub
@@ -309,6 +331,14 @@ class UkfNode(Node):
                 if got is None:
                     break
                 batch.append(got[0])
+        self._on_batch(batch, t_in)
+
+    def _on_batch(self, batch, t_in):
+        """Filter the (serialized) messages of one wake-up."""
+        with self._lock:
+            self._on_batch_locked(batch, t_in)
+
+    def _on_batch_locked(self, batch, t_in):
         n = len(batch)
         self.received += n
         self.rate.add(n)
@@ -596,16 +626,29 @@ class UkfNode(Node):
         self.published += len(idx)
 
     def on_shutdown(self):
-        """Stop a kernel compilation still running; the filter state is not persisted."""
+        """Stop the input thread and a kernel compilation still running.
+
+        The filter state is not persisted.
+        """
+        if self._input is not None:
+            self._input.stop()
         self.handover.stop()
 
     def destroy_node(self):
-        """Destroy the node; a kernel compilation still running is stopped with it."""
+        """Destroy the node; the input thread and a kernel compilation stop with it."""
+        if self._input is not None:
+            self._input.stop()
+            self.sub.destroy()
+            self._input = None
         self.handover.stop()
         return super().destroy_node()
 
     # diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
+        with self._lock:
+            self._publish_diagnostics_locked()
+
+    def _publish_diagnostics_locked(self):
         rate = self.rate.rate()
         p50, p99, pmax = self.latency.percentiles()
         ld = self.load
