@@ -299,3 +299,21 @@ def test_gap_counter_gives_back_long_late_runs_at_5_khz():
         k += m
     real = int((~keep).sum())
     assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
+
+
+def test_gap_counter_keeps_its_period_through_a_slow_catch_up():
+    # a 5 kHz publisher starved for 0.3 s, then catching up at its own top speed, one
+    # sample every 0.9 periods, for seconds: those steps are not the period
+    rng = np.random.default_rng(5)
+    p, n = 2e-4, 100000
+    st = np.arange(n) * p + np.abs(rng.normal(0, 3e-6, n))
+    late, k = st[20000] + 0.3, 20000
+    while late > st[k]:
+        st[k], late, k = late, late + 0.9 * p, k + 1
+    assert k > 30000                       # over 2 s of catch-up
+    keep = np.ones(n, bool)
+    for s0 in rng.choice(np.arange(100, n - 200), 300, replace=False):
+        keep[s0:s0 + rng.integers(5, 80)] = False
+    real = int((~keep).sum())
+    assert count_gaps(st) == 0
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real

@@ -238,9 +238,14 @@ class GapCounter:
             return
         cur = self.period
         if self._stable and abs(p / cur - 1) > 0.02:
-            # counting with a settled period: a stall and its catch-up burst can fill the
-            # window with steps of another length for a while; a new period must hold
-            # over three estimates in a row
+            # counting with a settled period: a stall and its catch-up can fill the window
+            # with steps of another length for seconds (a starved publisher catching up
+            # at its own top speed: steps of 0.9 periods); a settled period moves by less
+            # than 20 % only through the floor fits, by more only when three estimates
+            # in a row agree (a source whose rate really changed)
+            if abs(p / cur - 1) < 0.2:
+                self._changes.clear()
+                return
             self._changes.append(p)
             if (len(self._changes) < 3
                     or max(self._changes) > 1.02 * min(self._changes)):

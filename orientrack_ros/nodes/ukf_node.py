@@ -544,10 +544,17 @@ class UkfNode(Node):
             if dt > 0.0:
                 lost += add(dt)
         if lost:
-            self.get_logger().warning(
-                f'{lost} input sample(s) missing (stamp gaps at period '
-                f'{self.gaps.period * 1e3:.2f} ms, not caught up); {self.gaps.missing} so far',
-                throttle_duration_sec=5.0)
+            self._lost_unlogged += lost
+            now = time.monotonic()
+            # throttled here: rclpy's own throttle inspects the caller's frame on every
+            # call, which under overload (losses every few ms) costs more than the filter
+            if now - self._lost_logged_at >= 5.0:
+                self._lost_logged_at = now
+                self.get_logger().warning(
+                    f'{self._lost_unlogged} input sample(s) missing (stamp gaps at period '
+                    f'{self.gaps.period * 1e3:.2f} ms, not caught up); {self.gaps.missing} '
+                    f'so far')
+                self._lost_unlogged = 0
 
     def _count_flags(self, flags):
         n = flags.shape[0]
@@ -585,6 +592,8 @@ class UkfNode(Node):
         self._prev_flags = int(flags[-1])
 
     _prev_flags = 0
+    _lost_unlogged = 0
+    _lost_logged_at = -math.inf
 
     def _publish(self, q, p_body, last, msgs, t_in):
         """Publish the outputs of a run: every publish_every-th step, thinned past capacity.
