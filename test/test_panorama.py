@@ -317,3 +317,39 @@ def test_gap_counter_keeps_its_period_through_a_slow_catch_up():
     real = int((~keep).sum())
     assert count_gaps(st) == 0
     assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
+
+
+def stalled_1_khz(seed, longest):
+    """1 kHz stamps taken at publish time by a driver that stalls up to ``longest`` s.
+
+    Each stall (one in 0.2-3 s, the first within 0.3 s of the start) is followed by a
+    catch-up at the driver's top speed (10-300 us a sample); none is lost.
+    """
+    rng = np.random.default_rng(seed)
+    p, n = 1e-3, 20000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 2e-5, n))
+    k = int(rng.integers(0, 300))
+    while k < n - 3000:
+        late = sched[k] + rng.uniform(0.005, longest)
+        step = rng.uniform(1e-5, 3e-4)
+        while late > sched[k]:
+            st[k], late, k = late, late + step, k + 1
+        k += int(rng.integers(200, 3000))
+    return st
+
+
+@pytest.mark.parametrize('seed', range(8))
+def test_gap_counter_keeps_its_period_through_long_stalls_at_1_khz(seed):
+    # stalls of up to 0.5-1 s: the catch-up bursts fill the period window for several
+    # estimates; taking their steps for a faster source counted 459-12772 samples lost
+    # of none (the samples never run ahead of the schedule they had)
+    st = stalled_1_khz(seed, [0.5, 1.0][seed % 2])
+    assert count_gaps(st, quantile=0.1, hold=20) <= 5   # of 20 000 (0 to 4 seen)
+    # the same with runs of 5-60 samples lost: within 2 % of the real loss
+    rng = np.random.default_rng(100 + seed)
+    keep = np.ones(st.size, bool)
+    for s0 in rng.choice(np.arange(100, st.size - 3000), 60, replace=False):
+        keep[s0:s0 + rng.integers(5, 60)] = False
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep], quantile=0.1, hold=20) - real) <= 0.02 * real

@@ -121,6 +121,7 @@ class GapCounter:
         self._recent = collections.deque(maxlen=self.hold)   # the last steps
         self._estimates = collections.deque(maxlen=3)
         self._changes = collections.deque(maxlen=3)   # estimates far from a settled period
+        self._floors = collections.deque(maxlen=32)   # (t, i) of the recent block floors
         self._stable = False   # three period estimates in a row within 1 %: count
         # ... and a quarter of the window seen: the first steps of a stream stamped at
         # publish time can all be a catch-up burst (steps of the publish cost, not the period)
@@ -184,6 +185,7 @@ class GapCounter:
                         self.confirmed -= back
                         confirmed -= back
                         self._ref = floor[1:]
+                self._floors.append(self._cur[1:])
                 self._prev, self._cur, self._in_block = self._cur, None, 0
         self._steps.append(float(dt))
         self._n += 1
@@ -195,6 +197,18 @@ class GapCounter:
                     and max(self._estimates) < 1.01 * min(self._estimates)):
                 self._stable = True
         return confirmed
+
+    def _ahead_of_schedule(self, p):
+        """Whether the newest sample is two periods ``p`` ahead of the recent block floors.
+
+        A source that really became faster runs ahead of its old schedule without bound;
+        a driver catching up after a stall only comes back down to it (and losses only
+        lift the floor).
+        """
+        if not self._floors:
+            return True
+        floor = min(t - i * p for t, i in self._floors)
+        return self._t - self._i * p < floor - 2 * p
 
     def _estimate_period(self):
         steps = np.fromiter(self._steps, float)
@@ -231,6 +245,8 @@ class GapCounter:
             k = np.round(r)
             best.append((float(np.mean(np.abs(r - k) < 0.2)), c))
         if not best:   # nothing periodic: the mean step (undercounts, never explodes)
+            if self._stable:
+                return     # ... unless a period has settled: keep it
             best = [(1.0, mean)]
         top = max(sc for sc, _ in best)
         p = max(c for sc, c in best if sc >= 0.8 * top)
@@ -244,6 +260,11 @@ class GapCounter:
             # than 20 % only through the floor fits, by more only when three estimates
             # in a row agree (a source whose rate really changed)
             if abs(p / cur - 1) < 0.2:
+                self._changes.clear()
+                return
+            if p < cur and not self._ahead_of_schedule(cur):
+                # shorter steps, but the samples are not ahead of the recent floors: a
+                # catch-up after a stall (it ends on the floor), not a faster source
                 self._changes.clear()
                 return
             self._changes.append(p)
