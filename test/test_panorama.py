@@ -353,3 +353,40 @@ def test_gap_counter_keeps_its_period_through_long_stalls_at_1_khz(seed):
         keep[s0:s0 + rng.integers(5, 60)] = False
     real = int((~keep).sum())
     assert abs(count_gaps(st[keep], quantile=0.1, hold=20) - real) <= 0.02 * real
+
+
+def starved_5_khz(seed):
+    """5 kHz stamped at publish time by a driver that is starved now and then.
+
+    Every 1-4 s it can only publish every 1.5-1.7 periods (its own top speed, +-5 %)
+    for 0.5-1.5 s, falling behind, then catches up at 15 us a sample; none is lost.
+    """
+    rng = np.random.default_rng(seed)
+    p, n = 2e-4, 100000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 5e-6, n))
+    k = int(rng.integers(2000, 5000))
+    while k < n - 20000:
+        late, speed = sched[k], rng.uniform(1.5, 1.7) * p
+        end = sched[k] + rng.uniform(0.5, 1.5)
+        while late < end:
+            st[k], late, k = late, late + speed * rng.uniform(0.95, 1.05), k + 1
+        while late > sched[k]:
+            st[k], late, k = late, late + 1.5e-5, k + 1
+        k += int(rng.integers(5000, 20000))
+    return st
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_gap_counter_keeps_its_period_while_a_starved_driver_falls_behind(seed):
+    # the steps of a driver publishing at its own top speed are 1.5-1.7 periods for
+    # seconds: three estimates agreed on that longer 'period' (node_rate at 5 kHz:
+    # inferred -15 % of the real loss); the samples come back on schedule afterwards
+    st = starved_5_khz(seed)
+    assert count_gaps(st) <= 20   # of 100 000 (5 to 17 seen)
+    rng = np.random.default_rng(200 + seed)
+    keep = np.ones(st.size, bool)
+    for s0 in rng.choice(np.arange(100, st.size - 20000), 400, replace=False):
+        keep[s0:s0 + rng.integers(5, 100)] = False
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real

@@ -198,6 +198,9 @@ class GapCounter:
                 self._stable = True
         return confirmed
 
+    LONGER_AFTER = 10.0   #: s of stamps a settled period must be too short to grow
+    _longer_since = None   # stamp (relative) of the first estimate longer than it
+
     def _ahead_of_schedule(self, p):
         """Whether the newest sample is two periods ``p`` ahead of the recent block floors.
 
@@ -261,6 +264,17 @@ class GapCounter:
             # in a row agree (a source whose rate really changed)
             if abs(p / cur - 1) < 0.2:
                 self._changes.clear()
+                self._longer_since = None
+                return
+            if p < cur:
+                self._longer_since = None
+            elif self._longer_since is None:
+                self._longer_since = self._t
+            if p > cur and self._t - self._longer_since < self.LONGER_AFTER:
+                # longer steps: a driver stamping at publish time and starved of CPU
+                # publishes at its own top speed (1.6 periods at 5 kHz here) and falls
+                # behind for a second or so, then catches up; only a source slower for
+                # LONGER_AFTER seconds of stamps is taken to have changed its rate
                 return
             if p < cur and not self._ahead_of_schedule(cur):
                 # shorter steps, but the samples are not ahead of the recent floors: a
@@ -272,6 +286,7 @@ class GapCounter:
                     or max(self._changes) > 1.02 * min(self._changes)):
                 return
         self._changes.clear()
+        self._longer_since = None
         if cur is not None:
             ratio = cur / p
             if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.1:
