@@ -267,3 +267,126 @@ def test_gap_counter_counts_lost_samples_not_late_ones():
     keep = np.sort(rng.choice(frames.size, 900, replace=False))
     missing = count_gaps(frames[keep], quantile=0.1, hold=3, window=100)
     assert abs(missing - (keep[-1] - keep[0] + 1 - keep.size)) <= 0.05 * 2100
+
+
+def test_gap_counter_gives_back_long_late_runs_at_5_khz():
+    # a 5 kHz driver stamping at publish time on a busy machine: every 0.04-0.6 s it
+    # stalls 5-50 ms (up to 250 samples, longer than the two blocks a loss is confirmed
+    # over), then catches up publishing every 15 us; none is lost, so whatever such a
+    # run added while it looked like a loss must be given back
+    rng = np.random.default_rng(3)
+    p, n = 2e-4, 100000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 5e-6, n))
+    k = 0
+    while True:
+        k += int(rng.integers(200, 3000))
+        if k >= n:
+            break
+        late = sched[k] + rng.uniform(5e-3, 5e-2)
+        while k < n and late > sched[k]:
+            st[k], late, k = late, late + 1.5e-5, k + 1
+    assert count_gaps(st) == 0
+    # the same with runs of 5-150 samples lost: within 2 % of the real loss
+    keep = np.ones(n, bool)
+    k = 0
+    while True:
+        k += int(rng.integers(100, 500))
+        if k >= n - 200:
+            break
+        m = int(rng.integers(5, 150))
+        keep[k:k + m] = False
+        k += m
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
+
+
+def test_gap_counter_keeps_its_period_through_a_slow_catch_up():
+    # a 5 kHz publisher starved for 0.3 s, then catching up at its own top speed, one
+    # sample every 0.9 periods, for seconds: those steps are not the period
+    rng = np.random.default_rng(5)
+    p, n = 2e-4, 100000
+    st = np.arange(n) * p + np.abs(rng.normal(0, 3e-6, n))
+    late, k = st[20000] + 0.3, 20000
+    while late > st[k]:
+        st[k], late, k = late, late + 0.9 * p, k + 1
+    assert k > 30000                       # over 2 s of catch-up
+    keep = np.ones(n, bool)
+    for s0 in rng.choice(np.arange(100, n - 200), 300, replace=False):
+        keep[s0:s0 + rng.integers(5, 80)] = False
+    real = int((~keep).sum())
+    assert count_gaps(st) == 0
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
+
+
+def stalled_1_khz(seed, longest):
+    """1 kHz stamps taken at publish time by a driver that stalls up to ``longest`` s.
+
+    Each stall (one in 0.2-3 s, the first within 0.3 s of the start) is followed by a
+    catch-up at the driver's top speed (10-300 us a sample); none is lost.
+    """
+    rng = np.random.default_rng(seed)
+    p, n = 1e-3, 20000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 2e-5, n))
+    k = int(rng.integers(0, 300))
+    while k < n - 3000:
+        late = sched[k] + rng.uniform(0.005, longest)
+        step = rng.uniform(1e-5, 3e-4)
+        while late > sched[k]:
+            st[k], late, k = late, late + step, k + 1
+        k += int(rng.integers(200, 3000))
+    return st
+
+
+@pytest.mark.parametrize('seed', range(8))
+def test_gap_counter_keeps_its_period_through_long_stalls_at_1_khz(seed):
+    # stalls of up to 0.5-1 s: the catch-up bursts fill the period window for several
+    # estimates; taking their steps for a faster source counted 459-12772 samples lost
+    # of none (the samples never run ahead of the schedule they had)
+    st = stalled_1_khz(seed, [0.5, 1.0][seed % 2])
+    assert count_gaps(st, quantile=0.1, hold=20) <= 5   # of 20 000 (0 to 4 seen)
+    # the same with runs of 5-60 samples lost: within 2 % of the real loss
+    rng = np.random.default_rng(100 + seed)
+    keep = np.ones(st.size, bool)
+    for s0 in rng.choice(np.arange(100, st.size - 3000), 60, replace=False):
+        keep[s0:s0 + rng.integers(5, 60)] = False
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep], quantile=0.1, hold=20) - real) <= 0.02 * real
+
+
+def starved_5_khz(seed):
+    """5 kHz stamped at publish time by a driver that is starved now and then.
+
+    Every 1-4 s it can only publish every 1.5-1.7 periods (its own top speed, +-5 %)
+    for 0.5-1.5 s, falling behind, then catches up at 15 us a sample; none is lost.
+    """
+    rng = np.random.default_rng(seed)
+    p, n = 2e-4, 100000
+    sched = np.arange(n) * p
+    st = sched + np.abs(rng.normal(0, 5e-6, n))
+    k = int(rng.integers(2000, 5000))
+    while k < n - 20000:
+        late, speed = sched[k], rng.uniform(1.5, 1.7) * p
+        end = sched[k] + rng.uniform(0.5, 1.5)
+        while late < end:
+            st[k], late, k = late, late + speed * rng.uniform(0.95, 1.05), k + 1
+        while late > sched[k]:
+            st[k], late, k = late, late + 1.5e-5, k + 1
+        k += int(rng.integers(5000, 20000))
+    return st
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_gap_counter_keeps_its_period_while_a_starved_driver_falls_behind(seed):
+    # the steps of a driver publishing at its own top speed are 1.5-1.7 periods for
+    # seconds: three estimates agreed on that longer 'period' (node_rate at 5 kHz:
+    # inferred -15 % of the real loss); the samples come back on schedule afterwards
+    st = starved_5_khz(seed)
+    assert count_gaps(st) <= 20   # of 100 000 (5 to 17 seen)
+    rng = np.random.default_rng(200 + seed)
+    keep = np.ones(st.size, bool)
+    for s0 in rng.choice(np.arange(100, st.size - 20000), 400, replace=False):
+        keep[s0:s0 + rng.integers(5, 100)] = False
+    real = int((~keep).sum())
+    assert abs(count_gaps(st[keep]) - real) <= 0.02 * real

@@ -120,7 +120,12 @@ class GapCounter:
         self._cur = None       # floor of the current block
         self._recent = collections.deque(maxlen=self.hold)   # the last steps
         self._estimates = collections.deque(maxlen=3)
+        self._changes = collections.deque(maxlen=3)   # estimates far from a settled period
+        self._floors = collections.deque(maxlen=32)   # (t, i) of the recent block floors
         self._stable = False   # three period estimates in a row within 1 %: count
+        # ... and a quarter of the window seen: the first steps of a stream stamped at
+        # publish time can all be a catch-up burst (steps of the publish cost, not the period)
+        self._settle = max(32, int(window) // 4)
         self._in_block = 0
 
     def _lost_since_ref(self, floor):
@@ -171,8 +176,16 @@ class GapCounter:
                         if n >= self.block:
                             self._fits.append((floor[1] - self._ref[0]) / n)
                         self._ref = floor[1:]
-                    elif lost < 0:              # the reference was a late sample
+                    elif lost < 0:
+                        # the reference was a late sample: a driver that stamps at publish
+                        # time and stalled (a run of late samples longer than two blocks
+                        # looks like a loss until the samples are back on schedule); what
+                        # its lateness added to the count is given back
+                        back = min(-lost, self.confirmed)
+                        self.confirmed -= back
+                        confirmed -= back
                         self._ref = floor[1:]
+                self._floors.append(self._cur[1:])
                 self._prev, self._cur, self._in_block = self._cur, None, 0
         self._steps.append(float(dt))
         self._n += 1
@@ -180,10 +193,25 @@ class GapCounter:
                 or (self._n < 1024 and self._n % 32 == 0)):
             self._estimate_period()
             self._estimates.append(self.period)
-            if (not self._stable and self._n >= 32 and len(self._estimates) == 3
+            if (not self._stable and self._n >= self._settle and len(self._estimates) == 3
                     and max(self._estimates) < 1.01 * min(self._estimates)):
                 self._stable = True
         return confirmed
+
+    LONGER_AFTER = 10.0   #: s of stamps a settled period must be too short to grow
+    _longer_since = None   # stamp (relative) of the first estimate longer than it
+
+    def _ahead_of_schedule(self, p):
+        """Whether the newest sample is two periods ``p`` ahead of the recent block floors.
+
+        A source that really became faster runs ahead of its old schedule without bound;
+        a driver catching up after a stall only comes back down to it (and losses only
+        lift the floor).
+        """
+        if not self._floors:
+            return True
+        floor = min(t - i * p for t, i in self._floors)
+        return self._t - self._i * p < floor - 2 * p
 
     def _estimate_period(self):
         steps = np.fromiter(self._steps, float)
@@ -199,13 +227,20 @@ class GapCounter:
         # (the period is at most the mean step, and at least a quarter of it unless
         # three samples in four are lost: catch-up steps are far shorter)
         mean = float(steps.mean())
+        # the lower bound also from all the steps so far: a catch-up burst can fill the
+        # window, never the whole history
+        lo = 0.25 * max(mean, self._t / max(self._n, 1))
         best = []
-        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.6, 12))):
-            if not 0.25 * mean <= c <= 1.05 * mean:
+        # (quantiles up to 0.95: at 5 kHz stamped at publish time most steps can be
+        # catch-up steps, the one-period steps a minority above them)
+        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.95, 24))):
+            if not lo <= c <= 1.05 * mean:
                 continue
             near = steps[(steps >= 0.5 * c) & (steps <= 1.5 * c)]
             c = float(np.median(near)) if near.size else float(c)
-            if not 0.25 * mean <= c <= 1.05 * mean:
+            near = steps[np.abs(steps - c) <= 0.03 * c]   # the cluster itself
+            c = float(np.median(near)) if near.size else c
+            if not lo <= c <= 1.05 * mean:
                 continue
             r = steps[steps >= 0.5 * c] / c
             if r.size < 0.2 * steps.size:
@@ -213,12 +248,45 @@ class GapCounter:
             k = np.round(r)
             best.append((float(np.mean(np.abs(r - k) < 0.2)), c))
         if not best:   # nothing periodic: the mean step (undercounts, never explodes)
+            if self._stable:
+                return     # ... unless a period has settled: keep it
             best = [(1.0, mean)]
         top = max(sc for sc, _ in best)
         p = max(c for sc, c in best if sc >= 0.8 * top)
         if p <= 0:
             return
         cur = self.period
+        if self._stable and abs(p / cur - 1) > 0.02:
+            # counting with a settled period: a stall and its catch-up can fill the window
+            # with steps of another length for seconds (a starved publisher catching up
+            # at its own top speed: steps of 0.9 periods); a settled period moves by less
+            # than 20 % only through the floor fits, by more only when three estimates
+            # in a row agree (a source whose rate really changed)
+            if abs(p / cur - 1) < 0.2:
+                self._changes.clear()
+                self._longer_since = None
+                return
+            if p < cur:
+                self._longer_since = None
+            elif self._longer_since is None:
+                self._longer_since = self._t
+            if p > cur and self._t - self._longer_since < self.LONGER_AFTER:
+                # longer steps: a driver stamping at publish time and starved of CPU
+                # publishes at its own top speed (1.6 periods at 5 kHz here) and falls
+                # behind for a second or so, then catches up; only a source slower for
+                # LONGER_AFTER seconds of stamps is taken to have changed its rate
+                return
+            if p < cur and not self._ahead_of_schedule(cur):
+                # shorter steps, but the samples are not ahead of the recent floors: a
+                # catch-up after a stall (it ends on the floor), not a faster source
+                self._changes.clear()
+                return
+            self._changes.append(p)
+            if (len(self._changes) < 3
+                    or max(self._changes) > 1.02 * min(self._changes)):
+                return
+        self._changes.clear()
+        self._longer_since = None
         if cur is not None:
             ratio = cur / p
             if round(ratio) >= 2 and abs(ratio - round(ratio)) < 0.1:
@@ -227,9 +295,12 @@ class GapCounter:
                 return
         if len(self._fits) >= 3:     # the floor samples' period: exact, unbiased by
             fit = float(np.median(np.fromiter(self._fits, float)))   # catch-up steps
-            if cur is None or abs(fit / cur - 1) < 0.1:
+            # the fits measure spans in units of the current period, so they confirm
+            # whatever period they started from: checked against the steps themselves
+            if abs(fit / p - 1) < 0.05:
                 self.period = fit
                 return
+            self._fits.clear()
         self.period = p
 
 
