@@ -113,7 +113,7 @@ def main(argv=None):
         ts, tr, m = time_ours(frames, cam, blend, refine)
         img, cov = m.render()
         name = blend + (' + registration rotation' if refine else '')
-        name += ' (node default)' if refine and blend == 'two_band' else ''
+        name += ' (node default)' if refine and blend == P.DEFAULT_BLEND else ''
         print(f'| orientrack {name} | {np.median(ts) * 1e3:.2f} | '
               f'{np.percentile(ts, 90) * 1e3:.2f} | {tr * 1e3:.1f} | '
               f'{IQ.psnr(img, ref, cov):.1f} dB | {cov.mean():.2f} |')
