@@ -200,7 +200,10 @@ def test_slow_mosaic_drops_frames_instead_of_queueing(tmp_path, peer):
         yaw = 0.3 * t
         q.quaternion.z, q.quaternion.w = np.sin(yaw / 2), np.cos(yaw / 2)
         pq.publish(q)
-        if k % 7 == 0:    # ~30 frames/s
+        # ~100 frames/s of 640x480: more than this node paints into the 8192x4096 canvas
+        # (at ~30 frames/s a quiet 2-core machine painted 160 of 168 after the
+        # registration's speed-ups)
+        if k % 2 == 0:
             m = Image()
             m.header.stamp = q.header.stamp
             m.height, m.width, m.encoding, m.step = 480, 640, 'rgb8', 1920
