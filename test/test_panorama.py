@@ -239,6 +239,14 @@ def count_gaps(stamps, **kw):
     return g.missing
 
 
+def runs_lost(rng, n, runs, longest, lo, hi):
+    """Keep-mask of ``n`` samples: ``runs`` runs of 5..longest-1 lost, starting in [lo, hi)."""
+    keep = np.ones(n, bool)
+    for s0 in rng.choice(np.arange(lo, hi), runs, replace=False):
+        keep[s0:s0 + rng.integers(5, longest)] = False
+    return keep
+
+
 def test_gap_counter_counts_lost_samples_not_late_ones():
     rng = np.random.default_rng(0)
     t = np.arange(20000) * 1e-3
@@ -256,9 +264,7 @@ def test_gap_counter_counts_lost_samples_not_late_ones():
     # ... and losses among late samples are still counted (2 % of the real loss)
     assert abs(count_gaps(np.delete(late, lost)) - 300) <= 6
     # heavy loss from a reader that falls behind: runs of 5-80 samples missing
-    keep = np.ones(t.size, bool)
-    for s0 in rng.choice(np.arange(100, 19000), 60, replace=False):
-        keep[s0:s0 + rng.integers(5, 80)] = False
+    keep = runs_lost(rng, t.size, 60, 80, 100, 19000)
     real = int((~keep).sum())
     assert abs(count_gaps(t[keep]) - real) <= 0.02 * real
     assert abs(count_gaps(late[keep]) - real) <= 0.02 * real
@@ -311,9 +317,7 @@ def test_gap_counter_keeps_its_period_through_a_slow_catch_up():
     while late > st[k]:
         st[k], late, k = late, late + 0.9 * p, k + 1
     assert k > 30000                       # over 2 s of catch-up
-    keep = np.ones(n, bool)
-    for s0 in rng.choice(np.arange(100, n - 200), 300, replace=False):
-        keep[s0:s0 + rng.integers(5, 80)] = False
+    keep = runs_lost(rng, n, 300, 80, 100, n - 200)
     real = int((~keep).sum())
     assert count_gaps(st) == 0
     assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
@@ -348,9 +352,7 @@ def test_gap_counter_keeps_its_period_through_long_stalls_at_1_khz(seed):
     assert count_gaps(st, quantile=0.1, hold=20) <= 5   # of 20 000 (0 to 4 seen)
     # the same with runs of 5-60 samples lost: within 2 % of the real loss
     rng = np.random.default_rng(100 + seed)
-    keep = np.ones(st.size, bool)
-    for s0 in rng.choice(np.arange(100, st.size - 3000), 60, replace=False):
-        keep[s0:s0 + rng.integers(5, 60)] = False
+    keep = runs_lost(rng, st.size, 60, 60, 100, st.size - 3000)
     real = int((~keep).sum())
     assert abs(count_gaps(st[keep], quantile=0.1, hold=20) - real) <= 0.02 * real
 
@@ -385,8 +387,6 @@ def test_gap_counter_keeps_its_period_while_a_starved_driver_falls_behind(seed):
     st = starved_5_khz(seed)
     assert count_gaps(st) <= 20   # of 100 000 (5 to 17 seen)
     rng = np.random.default_rng(200 + seed)
-    keep = np.ones(st.size, bool)
-    for s0 in rng.choice(np.arange(100, st.size - 20000), 400, replace=False):
-        keep[s0:s0 + rng.integers(5, 100)] = False
+    keep = runs_lost(rng, st.size, 400, 100, 100, st.size - 20000)
     real = int((~keep).sum())
     assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
