@@ -561,20 +561,14 @@ class UkfNode(Node):
         if n == 0:
             return
         fc = self.flag_counts
+        # one sample (the usual batch at 1 kHz): Python ints cost less than numpy calls
         bits = int(flags[0]) if n == 1 else int(np.bitwise_or.reduce(flags))
+        for bit, name in ((K.F_ACCEL_GATED, 'accel_gated'), (K.F_REST, 'rest')):
+            if bits & bit:
+                fc[name] += 1 if n == 1 else int(np.count_nonzero(flags & bit))
         if not bits & (K.F_FROZEN | K.F_COV_REPAIRED):   # the usual case: no warning
-            if n == 1:
-                fc['accel_gated'] += bool(bits & K.F_ACCEL_GATED)
-                fc['rest'] += bool(bits & K.F_REST)
-            else:
-                if bits & K.F_ACCEL_GATED:
-                    fc['accel_gated'] += int(np.count_nonzero(flags & K.F_ACCEL_GATED))
-                if bits & K.F_REST:
-                    fc['rest'] += int(np.count_nonzero(flags & K.F_REST))
             self._prev_flags = int(flags[-1])
             return
-        fc['accel_gated'] += int(np.count_nonzero(flags & K.F_ACCEL_GATED))
-        fc['rest'] += int(np.count_nonzero(flags & K.F_REST))
         frozen = (flags & K.F_FROZEN) != 0
         if frozen.any():
             starts = frozen & ~np.concatenate([[bool(self._prev_flags & K.F_FROZEN)],
