@@ -39,6 +39,23 @@ def test_rotvec_round_trip_and_scipy(rots):
     np.testing.assert_allclose(quat.to_rotvec(quat.from_rotvec(tiny)), tiny, atol=1e-20)
 
 
+def test_one_quaternion_gives_what_the_batch_gives(rots):
+    """The scalar path for a single (4,) quaternion agrees with the vectorised one."""
+    r, s = rots
+    p, q = r.as_quat(), s.as_quat()
+    p[::3] *= -1.0                         # w < 0 too
+    v = r.as_rotvec()
+    v[:5] *= 1e-10                         # the series branch
+    q[:5] = quat.from_rotvec(v[:5])
+    pairs = [(quat.normalize, (p * 3.0,)), (quat.multiply, (p, q)), (quat.to_matrix, (p,)),
+             (quat.from_rotvec, (v,)), (quat.to_rotvec, (q,)), (quat.angle_between, (p, q))]
+    for fn, args in pairs:
+        batch = fn(*args)
+        for k in range(len(p)):
+            np.testing.assert_allclose(fn(*(a[k] for a in args)), batch[k], rtol=1e-12,
+                                       atol=1e-15, err_msg=fn.__name__)
+
+
 def test_euler_is_zyx_like_scipy(rots):
     r, _ = rots
     rpy = quat.to_euler(r.as_quat())

@@ -25,7 +25,7 @@ from . import quaternion as quat
 from ._kernel import njit, prange
 from .blending import blend_sample
 from .errors import OrientrackError
-from .registration import Registrar, mark_birth
+from .registration import FAST, Registrar
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -236,13 +236,93 @@ def _bilinear(frame, px, py, k):
             + ay * ((1 - ax) * frame[y0 + 1, x0, k] + ax * frame[y0 + 1, x0 + 1, k]))
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True)
+def _canvas_uv(dx, dy, dz, width, height, cyl):
+    """Canvas (u, v) of a world ray (:func:`world_to_canvas`); v: inf at a cylinder's pole."""
+    hz = math.sqrt(dx * dx + dy * dy)
+    u = (0.5 - math.atan2(dy, dx) / (2.0 * math.pi)) * width
+    if cyl:
+        v = height / 2.0 - width / (2.0 * math.pi) * dz / hz if hz > 0.0 else math.inf
+    else:
+        v = (0.5 - math.atan2(dz, hz) / math.pi) * height
+    return u, v
+
+
+@njit(cache=True, nogil=True)
+def _footprint(m, fx, fy, cx, cy, w, h, width, height, cyl):
+    """Bounds (r0, r1, c0, c1) of the canvas pixels a frame can paint.
+
+    ``c1 - c0 >= width``: every column. ``w``, ``h``: the frame's last pixel coordinates.
+    The frame border, 24 points a side, projected into the canvas, plus a margin of 2 px;
+    a frame that sees a pole spans every column up to the canvas edge.
+    """
+    k = 24
+    margin = 2
+    # canvas column of the frame centre: the border's columns are unwrapped about it
+    ox, oy = (w / 2 - cx) / fx, (h / 2 - cy) / fy
+    uc, _ = _canvas_uv(m[0, 0] * ox + m[1, 0] * oy + m[2, 0],
+                       m[0, 1] * ox + m[1, 1] * oy + m[2, 1],
+                       m[0, 2] * ox + m[1, 2] * oy + m[2, 2], width, height, cyl)
+    vmin, vmax = math.inf, -math.inf
+    dmin, dmax = math.inf, -math.inf
+    for side in range(4):
+        for i in range(k):
+            t = i / (k - 1.0)
+            if side == 0:
+                px, py = t * w, 0.0
+            elif side == 1:
+                px, py = w, t * h
+            elif side == 2:
+                px, py = (1.0 - t) * w, h
+            else:
+                px, py = 0.0, (1.0 - t) * h
+            x, y = (px - cx) / fx, (py - cy) / fy
+            # optical -> world: M^T r
+            u, v = _canvas_uv(m[0, 0] * x + m[1, 0] * y + m[2, 0],
+                              m[0, 1] * x + m[1, 1] * y + m[2, 1],
+                              m[0, 2] * x + m[1, 2] * y + m[2, 2], width, height, cyl)
+            if math.isfinite(v):
+                vmin = min(vmin, v)
+                vmax = max(vmax, v)
+            du = (u - uc + width / 2.0) % width - width / 2.0
+            dmin = min(dmin, du)
+            dmax = max(dmax, du)
+    # does the frame see a pole? (world +-z in the optical frame: row 2 of M)
+    pole_n = pole_s = False
+    for zs in (1.0, -1.0):
+        zx, zy, zz = zs * m[0, 2], zs * m[1, 2], zs * m[2, 2]
+        if zz > 1e-9:
+            ppx = fx * zx / zz + cx
+            ppy = fy * zy / zz + cy
+            if 0.0 <= ppx <= w and 0.0 <= ppy <= h:
+                if zs > 0:
+                    pole_n = True
+                else:
+                    pole_s = True
+    if vmin <= vmax:
+        r0 = max(0, int(math.floor(vmin)) - margin)
+        r1 = min(height, int(math.ceil(vmax)) + margin)
+    else:
+        r0, r1 = 0, height
+    if pole_n:
+        r0 = 0
+    if pole_s:
+        r1 = height
+    if pole_n or pole_s:
+        return r0, r1, 0, width
+    c0 = int(math.floor(uc + dmin)) - margin
+    c1 = int(math.ceil(uc + dmax)) + margin
+    return r0, r1, c0, c1
+
+
+@njit(cache=True, nogil=True, parallel=True, fastmath=FAST, error_model='numpy')
 def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az, mode,
-           acc, wsum, wta, best, wgt_edge, age, fidx, key, fill_only):
+           acc, wsum, wta, best, wgt_edge, age, fidx, key, fill_only, birth):
     """Inverse-map one frame into the canvas over rows x cols (the footprint).
 
     ``fill_only``: paint only pixels nothing has painted yet (a frame whose
-    registration failed: it must not overwrite registered content).
+    registration failed: it must not overwrite registered content). ``birth``: the
+    frame index that first painted each pixel (-1: none yet), set here to ``fidx``.
 
     For each canvas pixel: world ray -> optical ray -> pixel; bilinear sample; weight =
     distance to the nearest frame border in pixels / wgt_edge (clipped to 1); centrality
@@ -270,6 +350,8 @@ def _paint(frame, m, fx, fy, cx, cy, rows, cols, sin_el, cos_el, sin_az, cos_az,
             fresh += blend_sample(_bilinear(frame, px, py, 0), _bilinear(frame, px, py, 1),
                                   _bilinear(frame, px, py, 2), wt, score, mode, key, r, c,
                                   acc, wsum, wta, best, age, fidx)
+            if birth[r, c] < 0:
+                birth[r, c] = fidx
     return n, fresh
 
 
@@ -381,44 +463,14 @@ class Mosaic:
     def footprint(self, q, cam):
         """Canvas rows and columns (index arrays) that a frame can paint."""
         m = camera_matrix(q, self.extrinsic)
-        k = 24
-        w, h = cam.width - 1.0, cam.height - 1.0
-        t = np.linspace(0.0, 1.0, k)
-        px = np.concatenate([t * w, np.full(k, w), t[::-1] * w, np.zeros(k)])
-        py = np.concatenate([np.zeros(k), t * h, np.full(k, h), t[::-1] * h])
-        rays = np.stack([(px - cam.cx) / cam.fx, (py - cam.cy) / cam.fy, np.ones_like(px)], -1)
-        d = rays @ m     # optical -> world: M^T r, row-vector form
-        u, v = world_to_canvas(d, self.width, self.height, self.projection)
-        centre = np.array([(w / 2 - cam.cx) / cam.fx, (h / 2 - cam.cy) / cam.fy, 1.0]) @ m
-        uc, _ = world_to_canvas(centre, self.width, self.height, self.projection)
-        # does the frame see a pole? then it spans every column up to the canvas edge
-        poles = []
-        for zsign in (1.0, -1.0):
-            p_opt = m @ np.array([0.0, 0.0, zsign])
-            if p_opt[2] > 1e-9:
-                ppx = cam.fx * p_opt[0] / p_opt[2] + cam.cx
-                ppy = cam.fy * p_opt[1] / p_opt[2] + cam.cy
-                if 0 <= ppx <= w and 0 <= ppy <= h:
-                    poles.append(zsign)
-        margin = 2
-        v = v[np.isfinite(v)]
-        r0 = int(max(0, math.floor(v.min()) - margin)) if v.size else 0
-        r1 = int(min(self.height, math.ceil(v.max()) + margin)) if v.size else self.height
-        if 1.0 in poles:
-            r0 = 0
-        if -1.0 in poles:
-            r1 = self.height
+        r0, r1, c0, c1 = _footprint(m, float(cam.fx), float(cam.fy), float(cam.cx),
+                                    float(cam.cy), float(cam.width - 1), float(cam.height - 1),
+                                    self.width, self.height, self.projection == 'cylindrical')
         rows = np.arange(r0, r1, dtype=np.int64)
-        if poles:
+        if c1 - c0 >= self.width:
             cols = np.arange(self.width, dtype=np.int64)
         else:
-            du = (u - uc + self.width / 2) % self.width - self.width / 2   # unwrap about uc
-            c0 = math.floor(uc + du.min()) - margin
-            c1 = math.ceil(uc + du.max()) + margin
-            if c1 - c0 >= self.width:
-                cols = np.arange(self.width, dtype=np.int64)
-            else:
-                cols = np.arange(c0, c1, dtype=np.int64) % self.width
+            cols = np.arange(c0, c1, dtype=np.int64) % self.width
         return rows, cols
 
     def add(self, frame, q, cam):
@@ -447,7 +499,7 @@ class Mosaic:
         n, fresh = _paint(frame, m, float(cam.fx), float(cam.fy), float(cam.cx),
                           float(cam.cy), rows, cols, self._sin_el, self._cos_el, self._sin_az,
                           self._cos_az, self.mode, self.acc, self.wsum, self.wta, self.best,
-                          edge, self.age, self.frames, key, held)
+                          edge, self.age, self.frames, key, held, self.birth)
         if held:
             self.held += 1
         elif key:
@@ -455,7 +507,6 @@ class Mosaic:
             self._unkeyed_fraction = 0.0
         elif n:
             self._unkeyed_fraction = fresh / n
-        mark_birth(self.wsum, self.birth, rows, cols, self.frames)
         self._history.append((self.frames, q, not held))
         del self._history[:-2]
         self.orientation = q

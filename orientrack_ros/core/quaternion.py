@@ -13,9 +13,14 @@ Every function takes arrays of shape ``(..., 4)`` (quaternions) or
 ``(..., 3)`` (vectors) and broadcasts over the leading axes.
 """
 
+import math
+
 import numpy as np
 
 from .errors import OrientrackError
+
+# One quaternion (shape (4,)) takes a scalar path in the functions the mosaic calls per
+# frame: numpy's per-call overhead on 0-d slices is tens of microseconds a function.
 
 
 def as_quat(q, name='q'):
@@ -24,6 +29,10 @@ def as_quat(q, name='q'):
     :raises OrientrackError: if the last axis is not 4 long or a value is not finite.
     """
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        if not all(map(math.isfinite, q.tolist())):
+            raise OrientrackError(f'{name} contains NaN or inf')
+        return q
     if q.ndim == 0 or q.shape[-1] != 4:
         raise OrientrackError(f'{name} must have shape (..., 4), got {q.shape!r}')
     if not np.all(np.isfinite(q)):
@@ -34,6 +43,13 @@ def as_quat(q, name='q'):
 def normalize(q):
     """Normalise quaternions (..., 4) to unit length, with the sign making ``w >= 0``."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if n == 0:
+            raise OrientrackError('cannot normalise a zero quaternion')
+        n = -n if w < 0 else n
+        return np.array([x / n, y / n, z / n, w / n])
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n == 0):
         raise OrientrackError('cannot normalise a zero quaternion')
@@ -45,6 +61,13 @@ def multiply(p, q):
     """Hamilton product ``p * q`` of arrays (..., 4)."""
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)
+    if p.shape == (4,) and q.shape == (4,):
+        px, py, pz, pw = p.tolist()
+        qx, qy, qz, qw = q.tolist()
+        return np.array([pw * qx + px * qw + py * qz - pz * qy,
+                         pw * qy - px * qz + py * qw + pz * qx,
+                         pw * qz + px * qy - py * qx + pz * qw,
+                         pw * qw - px * qx - py * qy - pz * qz])
     px, py, pz, pw = np.moveaxis(p, -1, 0)
     qx, qy, qz, qw = np.moveaxis(q, -1, 0)
     return np.stack([
@@ -64,6 +87,11 @@ def conjugate(q):
 def from_rotvec(v):
     """Exponential map: rotation vectors (..., 3) in rad to unit quaternions (..., 4)."""
     v = np.asarray(v, dtype=float)
+    if v.shape == (3,):
+        x, y, z = v.tolist()
+        angle = math.sqrt(x * x + y * y + z * z)
+        k = 0.5 - angle ** 2 / 48.0 if angle < 1e-8 else math.sin(0.5 * angle) / angle
+        return np.array([x * k, y * k, z * k, math.cos(0.5 * angle)])
     angle = np.linalg.norm(v, axis=-1, keepdims=True)
     half = 0.5 * angle
     # sin(a/2)/a, with its series near zero
@@ -76,6 +104,13 @@ def from_rotvec(v):
 def to_rotvec(q):
     """Logarithm map: unit quaternions (..., 4) to rotation vectors (..., 3), angle <= pi."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        if w < 0:
+            x, y, z, w = -x, -y, -z, -w
+        s = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 / w if s < 1e-8 else 2.0 * math.atan2(s, w) / s
+        return np.array([x * k, y * k, z * k])
     q = np.where(q[..., 3:4] < 0, -q, q)
     xyz = q[..., :3]
     s = np.linalg.norm(xyz, axis=-1, keepdims=True)
@@ -103,6 +138,11 @@ def rotate_inverse(q, v):
 def to_matrix(q):
     """Rotation matrices (..., 3, 3) of unit quaternions (..., 4)."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     x, y, z, w = np.moveaxis(q, -1, 0)
     return np.stack([
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
@@ -164,6 +204,9 @@ def from_euler(rpy):
 def angle_between(p, q):
     """Rotation angle (rad) of ``conj(p) * q``, in [0, pi]: the distance of two orientations."""
     r = multiply(conjugate(p), q)
+    if r.shape == (4,):
+        x, y, z, w = r.tolist()
+        return 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w))
     return 2.0 * np.arctan2(np.linalg.norm(r[..., :3], axis=-1), np.abs(r[..., 3]))
 
 

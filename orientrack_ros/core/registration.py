@@ -8,7 +8,7 @@ over an image pyramid, with Huber weights and a brightness offset. The result is
 world-frame rotation that moves the prior onto the orientation the image content says.
 
 Only canvas pixels first painted at least ``register_age`` frames before the frame are
-used (the *birth* map kept here): a chain of links to the frames just before would let
+used (the *birth* map the mosaic keeps): a chain of links to the frames just before would let
 small errors add up into a wander; older content (revisits) closes the drift.
 
 A measurement is refused, and counted by reason, when the overlap is small
@@ -27,6 +27,10 @@ import numpy as np
 
 from ._kernel import njit, prange
 
+#: LLVM fast-math flags of the per-pixel kernels: reassociation and contraction, but
+#: no assumption that values are finite (a NaN must still test as one)
+FAST = {'reassoc', 'contract', 'arcp', 'nsz', 'afn'}
+
 REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual')
 
 
@@ -41,17 +45,6 @@ class RegistrationResult:
     overlap: float = 0.0               #: fraction of template pixels usable
     texture: float = 0.0               #: weakest-direction gradient energy, (grey/px)^2
     inliers: float = 0.0               #: fraction of pixels within the Huber threshold
-
-
-@njit(cache=True, nogil=True)
-def mark_birth(wsum, birth, rows, cols, fidx):
-    """Birth map: the frame index that first painted each pixel (-1: never)."""
-    for ir in range(rows.shape[0]):
-        r = rows[ir]
-        for ic in range(cols.shape[0]):
-            c = cols[ic]
-            if birth[r, c] < 0 and wsum[r, c] > 0.0:
-                birth[r, c] = fidx
 
 
 #: odd polynomial for atan on [0, 1] (least squares, max error 2.7e-7 rad: 1e-4 canvas px)
@@ -81,7 +74,7 @@ def fast_atan2(y, x):
 NEVER = np.iinfo(np.int32).max   #: ``newest`` of a template pixel the canvas cannot give
 
 
-@njit(cache=True, nogil=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True, fastmath=FAST, error_model='numpy')
 def _render_canvas(acc, wsum, birth, mt, xs, ys, cyl, out, newest):
     """Grey canvas (feathered composite) seen along the rays of a pixel grid.
 
@@ -154,7 +147,7 @@ def _grey(rgb, out):
                          + np.float32(rgb[i, j, 2])) / np.float32(3.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=FAST, error_model='numpy')
 def _gn_accumulate(img, tmpl, gx, gy, mask, a, fx, fy, cx, cy, beta, huber, hmat, bvec):
     """One inverse-compositional Gauss-Newton step: normal equations of (omega, offset).
 
@@ -599,7 +592,6 @@ def warm_up():
     acc = np.zeros((8, 16, 3), np.float32)
     wsum = np.ones((8, 16), np.float32)
     birth = np.zeros((8, 16), np.int32)
-    mark_birth(wsum, birth, np.arange(8, dtype=np.int64), np.arange(16, dtype=np.int64), 0)
     xs = np.zeros((1, 2, 2))
     out = np.empty((2, 2), np.float32)
     newest = np.empty((2, 2), np.int32)
