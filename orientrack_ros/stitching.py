@@ -259,7 +259,8 @@ def stitch_bag(path, output, orientation='imu', registration='rotation', blend=N
     if registration != 'off':
         refused = ', '.join(f'{k} {v}' for k, v in m.registrar.counts.items())
         lines.append(f'registered {m.registered} frames ({m.registrar.alternative} from the '
-                     f'last registered orientation; fallback to the prior: {refused}; '
+                     f'last registered orientation, {m.registrar.verified} large corrections '
+                     f'confirmed from another start; fallback to the prior: {refused}; '
                      f'{m.held} held, painted only where the canvas was empty); '
                      f'final correction {np.degrees(np.linalg.norm(m.correction)):.2f} deg')
     lines.append(f'time per frame p50 {1e3 * np.median(r.paint_time):.1f} ms')

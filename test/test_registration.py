@@ -179,3 +179,41 @@ def test_gn_kernel_helpers_match_numpy():
         R._logm_t(ex, lg)
         np.testing.assert_allclose(lg, R._logm(ex.T), atol=1e-9)
     assert not R._solve4(np.zeros((4, 4)), np.ones(4), np.empty(4))
+
+
+def _stripes(period):
+    """A scene periodic in azimuth and elevation: every `period` rad looks the same."""
+    az, el = P.canvas_angles(2048, 1024)
+    a, e = np.meshgrid(az, el)
+    g = 128 + 60 * np.sin(2 * np.pi * a / period) + 40 * np.sin(2 * np.pi * e / period)
+    return np.repeat(np.clip(g, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+
+
+@pytest.mark.parametrize('scene, prior_deg, period_deg', [('stripes', 6.0, 10.0),
+                                                          ('procedural', 5.0, None)])
+def test_a_large_correction_stands_only_when_a_fit_from_another_start_agrees(
+        scene, prior_deg, period_deg):
+    """A prior 6 deg off over content that repeats every 10 deg ends in the false minimum
+    4 deg further on; a fit from the last registered frame finds the true one: the
+    measurement is refused (``unconfirmed``), the frame held, the correction unchanged.
+    Over content that fixes the orientation, the same jump of the prior is corrected."""
+    view = VIEW if scene == 'procedural' else P.ViewRenderer(
+        _stripes(np.radians(period_deg)), CAM, supersample=2)
+    m = P.Mosaic(W, H, blend='seam', registration='rotation', register_age=5)
+    qs = pan(30)
+    for q in qs[:-1]:
+        m.add(view.render(q), q, CAM)
+    assert m.last_registration.ok
+    before = m.correction.copy()
+    prior = quat.multiply(rot([0.0, 0.0, np.radians(prior_deg)]), qs[-1])
+    m.add(view.render(qs[-1]), prior, CAM)
+    res = m.last_registration
+    if scene == 'stripes':
+        assert not res.ok and res.reason == 'unconfirmed', res
+        assert m.registrar.counts['unconfirmed'] == 1 and m.held == 1
+        assert np.allclose(m.correction, before)
+        assert deg_between(m.orientation, prior) < 0.01       # painted (fill-only) at the prior
+    else:
+        assert res.ok, res
+        assert m.registrar.verified == 1
+        assert deg_between(m.orientation, qs[-1]) < 0.05

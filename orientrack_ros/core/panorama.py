@@ -25,7 +25,7 @@ from . import quaternion as quat
 from ._kernel import njit, prange
 from .blending import blend_sample
 from .errors import OrientrackError
-from .registration import FAST, Registrar
+from .registration import FAST, HOLD_REASONS, Registrar, RegistrationResult
 
 R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -38,6 +38,10 @@ REGISTRATIONS = ('off', 'heading', 'rotation')
 CORRECTION_GAIN = 1.0
 MAX_CORRECTION_STEP = 0.25   # rad per frame
 RECENT_AGE = 3
+#: a registration that moves the prior by more than this (rad) is checked from other starts
+VERIFY_ANGLE = math.radians(2.0)
+#: two fits from different starts agree when they end within this (rad)
+AGREE_ANGLE = math.radians(0.5)
 
 
 @dataclass
@@ -513,12 +517,15 @@ class Mosaic:
         self.frames += 1
         return n
 
-    def _candidates(self, prior):
+    def _candidates(self, prior, min_angle=None):
         """Other priors to try when the IMU's disagrees with the canvas.
 
         The last registered orientation and its constant-rate extrapolation (a gyro
-        fault, a jump of the prior).
+        fault, a jump of the prior), each only if more than ``min_angle`` (rad; default
+        half the registrar's search range) from ``prior``.
         """
+        if min_angle is None:
+            min_angle = 0.5 * self.registrar.max_angle
         h = [x for x in self._history if x[2]]
         out = []
         if h and h[-1][0] == self.frames - 1:
@@ -527,15 +534,46 @@ class Mosaic:
                 step = quat.multiply(last, quat.conjugate(h[0][1]))
                 out.append(quat.normalize(quat.multiply(step, last)))
             out.append(last)
-        return [c for c in out if quat.angle_between(c, prior) > 0.5 * self.registrar.max_angle]
+        return [c for c in out if quat.angle_between(c, prior) > min_angle]
+
+    def _verify(self, res, used, prior, measure):
+        """Check a large correction from other starts; return the result to use.
+
+        Gauss-Newton from a far prior can end in a false minimum (a wrong alignment that
+        still fits most pixels). A measurement that moves the prior by more than
+        ``VERIFY_ANGLE`` is fitted again from the last registered orientation and its
+        extrapolation (the starts of :meth:`_candidates` at least that far from the
+        one used). It stands if a fit from there ends within ``AGREE_ANGLE`` of it
+        (``registrar.verified``), or if no fit from there succeeds (nothing to check
+        against); if they succeed elsewhere, the content does not fix the orientation
+        and the measurement is refused as ``unconfirmed``.
+        """
+        measured = quat.multiply(quat.from_rotvec(res.rotvec), used)
+        if quat.angle_between(measured, prior) <= VERIFY_ANGLE:
+            return res
+        disagree = False
+        for cand in self._candidates(used, VERIFY_ANGLE):
+            r2 = measure(cand)
+            if not r2.ok:
+                continue
+            if quat.angle_between(quat.multiply(quat.from_rotvec(r2.rotvec), cand),
+                                  measured) <= AGREE_ANGLE:
+                self.registrar.verified += 1
+                return res
+            disagree = True
+        if not disagree:
+            return res
+        return RegistrationResult(False, 'unconfirmed', res.rotvec, res.rms, res.overlap,
+                                  res.texture, res.inliers)
 
     def _register(self, frame, q, cam):
         """Register a frame against old enough canvas content; update the correction.
 
         Returns (orientation to paint at or None for the corrected prior, held): a frame
         whose registration failed where old content exists (``large_residual``,
-        ``diverged``: it disagrees with the canvas) is *held*: it paints only pixels
-        nothing painted yet, so a wrong prior cannot overwrite registered content.
+        ``diverged``, ``unconfirmed``: it disagrees with the canvas) is *held*: it paints
+        only pixels nothing painted yet, so a wrong prior cannot overwrite registered
+        content.
         """
         prior = quat.normalize(quat.multiply(self._correction, q))
         recent = self.frames - self.recent_age if self.recent_age > 0 else None
@@ -556,10 +594,12 @@ class Mosaic:
                     res, used = r2, cand
                     self.registrar.alternative += 1
                     break
+        if res.ok and self.registration == 'rotation':
+            res = self._verify(res, used, prior, measure)
         self.registrar.count(res)
         self.last_registration = res
         if not res.ok:             # no confident measurement: the correction holds
-            return None, res.reason in ('large_residual', 'diverged')
+            return None, res.reason in HOLD_REASONS
         measured = quat.normalize(quat.multiply(quat.from_rotvec(res.rotvec), used))
         e = quat.to_rotvec(quat.multiply(measured, quat.conjugate(prior)))
         if self.registration == 'heading':

@@ -14,7 +14,8 @@ small errors add up into a wander; older content (revisits) closes the drift.
 A measurement is refused, and counted by reason, when the overlap is small
 (``little_overlap``), the content has too little texture to fix all three angles
 (``low_texture``), the fit leaves the search range or does not converge (``diverged``) or
-too many pixels disagree (``large_residual``: moving content, a wrong prior).
+too many pixels disagree (``large_residual``: moving content, a wrong prior); the mosaic
+adds ``unconfirmed`` (a large correction that fits from other starts contradict).
 
 Conventions: those of :mod:`orientrack_ros.core.panorama` (camera matrix ``M`` maps world
 rays to the optical frame).
@@ -31,7 +32,9 @@ from ._kernel import njit, prange
 #: no assumption that values are finite (a NaN must still test as one)
 FAST = {'reassoc', 'contract', 'arcp', 'nsz', 'afn'}
 
-REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual')
+REASONS = ('little_overlap', 'low_texture', 'diverged', 'large_residual', 'unconfirmed')
+#: refusals that say the frame disagrees with the canvas: the mosaic paints it fill-only
+HOLD_REASONS = ('diverged', 'large_residual', 'unconfirmed')
 
 
 @dataclass
@@ -420,6 +423,7 @@ class Registrar:
         self.accepted = 0
         self.recent = 0   #: accepted against recent content (see ``recent_idx``)
         self.alternative = 0   #: accepted from another prior than the IMU's (the mosaic's)
+        self.verified = 0      #: large corrections confirmed from another start (the mosaic's)
 
     def reset_counts(self):
         """Zero the counters."""
@@ -427,6 +431,7 @@ class Registrar:
         self.accepted = 0
         self.recent = 0
         self.alternative = 0
+        self.verified = 0
 
     def count(self, res):
         """Count one frame's final result (``register(..., count=False)`` leaves it)."""

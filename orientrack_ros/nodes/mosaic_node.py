@@ -582,6 +582,7 @@ class MosaicNode(Node):
             'correction_deg': f'{np.degrees(np.linalg.norm(self.mosaic.correction)):.3f}',
             'frames_registered': self.mosaic.registered,
             'frames_registered_from_last_orientation': self.mosaic.registrar.alternative,
+            'large_corrections_confirmed': self.mosaic.registrar.verified,
             'frames_held_fill_only': self.mosaic.held,
             **{f'registration_fallback_{r}': self.mosaic.registrar.counts[r] for r in REASONS},
         }
