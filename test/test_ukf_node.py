@@ -264,8 +264,8 @@ def test_serialized_fast_path_matches_rclpy_messages():
         m.linear_acceleration_covariance[8] = 0.5
         sec, nsec, fr, v, start, raw = conv.imu_from_cdr(serialize_message(m))
         assert (sec, nsec, fr) == (m.header.stamp.sec, m.header.stamp.nanosec, frame)
-        assert v[conv.IMU_GYRO:conv.IMU_GYRO + 3].tolist() == [0.1, -0.2, 0.3]
-        assert v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3].tolist() == [1.0, 2.0, 9.5]
+        assert list(v[conv.IMU_GYRO:conv.IMU_GYRO + 3]) == [0.1, -0.2, 0.3]
+        assert list(v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3]) == [1.0, 2.0, 9.5]
         assert v[conv.IMU_GYRO_COV] == 0.25 and v[conv.IMU_ACCEL_COV + 8] == 0.5
         q = quat.from_euler([0.1, 0.2, 0.3])
         cov = np.arange(9.0)

@@ -83,8 +83,8 @@ def _doubles_start(frame_len):
 def imu_from_cdr(buf):
     """Parse a serialized sensor_msgs/Imu.
 
-    Returns ``(sec, nanosec, frame_id, values, start, buf)``: ``values`` the (37,)
-    float64 fields (offsets ``IMU_*``), ``start`` their byte offset in ``buf`` (for
+    Returns ``(sec, nanosec, frame_id, values, start, buf)``: ``values`` a tuple of the
+    37 float64 fields (offsets ``IMU_*``), ``start`` their byte offset in ``buf`` (for
     :func:`imu_cdr_with`); ``buf`` is the input, or its little-endian re-serialisation
     (big-endian data goes through rclpy).
 
@@ -99,7 +99,10 @@ def imu_from_cdr(buf):
     if n < 1 or len(buf) < start + IMU_DOUBLES * 8:
         raise ValueError(f'serialized Imu of {len(buf)} bytes with a {n}-byte frame_id')
     frame = bytes(buf[16:15 + n]).decode('utf-8', 'replace')
-    return sec, nsec, frame, np.frombuffer(buf, '<f8', IMU_DOUBLES, start), start, buf
+    return sec, nsec, frame, _UNPACK_DOUBLES(buf, start), start, buf
+
+
+_UNPACK_DOUBLES = struct.Struct(f'<{IMU_DOUBLES}d').unpack_from
 
 
 def imu_cdr_with(buf, start, q, cov_world_flat, gyro_corrected, accel=None):
@@ -110,13 +113,16 @@ def imu_cdr_with(buf, start, q, cov_world_flat, gyro_corrected, accel=None):
     replaced by ``accel``, e.g. rescaled by ``accel_scale``).
     """
     out = bytearray(buf)
-    v = np.frombuffer(out, '<f8', (IMU_GYRO if accel is None else IMU_ACCEL) + 3, start)
-    v[IMU_ORIENTATION:IMU_ORIENTATION + 4] = q
-    v[IMU_ORIENTATION_COV:IMU_ORIENTATION_COV + 9] = cov_world_flat
-    v[IMU_GYRO:IMU_GYRO + 3] = gyro_corrected
+    # orientation (4) and its covariance (9) are contiguous; the gyro follows them
+    _PACK_Q_COV(out, start + 8 * IMU_ORIENTATION, *q, *cov_world_flat)
+    _PACK_3(out, start + 8 * IMU_GYRO, *gyro_corrected)
     if accel is not None:
-        v[IMU_ACCEL:IMU_ACCEL + 3] = accel
+        _PACK_3(out, start + 8 * IMU_ACCEL, *accel)
     return bytes(out)
+
+
+_PACK_Q_COV = struct.Struct('<13d').pack_into
+_PACK_3 = struct.Struct('<3d').pack_into
 
 
 class QuaternionStampedCdr:

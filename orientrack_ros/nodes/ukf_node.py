@@ -371,8 +371,8 @@ class UkfNode(Node):
             except Exception as e:  # noqa: BLE001 - any undecodable payload is a drop
                 self.drops.drop('undecodable', f'{type(e).__name__}: {e}')
                 continue
-            gx, gy, gz = v[conv.IMU_GYRO:conv.IMU_GYRO + 3].tolist()
-            ax, ay, az = v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3].tolist()
+            gx, gy, gz = v[conv.IMU_GYRO:conv.IMU_GYRO + 3]
+            ax, ay, az = v[conv.IMU_ACCEL:conv.IMU_ACCEL + 3]
             if v[conv.IMU_GYRO_COV] == -1.0 or v[conv.IMU_ACCEL_COV] == -1.0:
                 absent = [name for name, i in (('angular_velocity', conv.IMU_GYRO_COV),
                                                ('linear_acceleration', conv.IMU_ACCEL_COV))
@@ -614,18 +614,26 @@ class UkfNode(Node):
         covs = world_covariances(q, p_body, idx)
         b0, b1, b2 = self.filter.b.tolist()[:3]
         make_q = self._out_q.make
-        pub_imu, pub_q, add_latency = self.pub_imu.publish, self.pub_q.publish, self.latency.add
+        add_latency = self.latency.add
         imu_cdr_with, perf_counter = conv.imu_cdr_with, time.perf_counter
         qs = q.tolist()
-        for j, k in enumerate(idx):
-            raw, start, sec, nsec, gx, gy, gz, acc = msgs[k if last is None else int(last[k])]
-            pub_imu(imu_cdr_with(raw, start, qs[k], covs[j], (gx - b0, gy - b1, gz - b2), acc))
-            pub_q(make_q(sec, nsec, qs[k]))
-            if self.pub_rpy is not None:
-                self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
-                                                   self.world_frame,
-                                                   quat.to_euler(np.array(qs[k]))))
-            add_latency(perf_counter() - t_in)
+        # the outputs are serialized already: rclpy's Publisher.publish would check the
+        # type and enter the handle's context for each message (a third of its cost);
+        # here the handles are held once for the batch and written to directly
+        h_imu, h_q = self.pub_imu.handle, self.pub_q.handle
+        with h_imu, h_q:
+            pub_imu, pub_q = h_imu.publish_raw, h_q.publish_raw
+            for j, k in enumerate(idx):
+                raw, start, sec, nsec, gx, gy, gz, acc = msgs[k if last is None
+                                                              else int(last[k])]
+                pub_imu(imu_cdr_with(raw, start, qs[k], covs[j], (gx - b0, gy - b1, gz - b2),
+                                     acc))
+                pub_q(make_q(sec, nsec, qs[k]))
+                if self.pub_rpy is not None:
+                    self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
+                                                       self.world_frame,
+                                                       quat.to_euler(np.array(qs[k]))))
+                add_latency(perf_counter() - t_in)
         self.published += len(idx)
 
     def on_shutdown(self):
