@@ -88,3 +88,34 @@ def test_the_last_frames_of_a_stream_are_closed_by_the_clock():
     assert c.lost == 0
     c.expire(now=99 / 30 + 2.5)
     assert c.lost == 10         # ... until they waited longer than the horizon
+
+
+def lossy(n, p_image, p_info, seed, period=1 / 15):
+    """n frames over a link that delivers each image and each camera_info at random."""
+    rng = np.random.default_rng(seed)
+    img, inf = rng.random(n) < p_image, rng.random(n) < p_info
+    c = PairedStamps()
+    for k in range(n):
+        t = 50.0 + k * period
+        if inf[k]:
+            c.info(t, now=t)
+        if img[k]:
+            c.image(t)
+    c.expire(now=50.0 + n * period + 10.0)
+    return c, int(np.count_nonzero(~img))
+
+
+def test_frames_lost_with_their_camera_info_are_counted_from_its_stamp_gaps():
+    """A congested link: 6 % of the images and 83 % of the camera_info get through.
+    camera_info without image alone would leave out the frames lost with theirs (17 %)."""
+    for seed in range(3):
+        c, lost = lossy(450, 0.06, 0.83, seed)
+        assert c.trusted
+        assert abs(c.missing - lost) <= 0.02 * lost, (c.missing, lost, c.lost)
+        assert c.lost < 0.9 * lost          # what pairing alone counts
+
+
+def test_no_image_at_all_counts_every_frame_camera_info_announced():
+    c, lost = lossy(450, 0.0, 0.8, 4)
+    assert lost == 450 and c.trusted
+    assert abs(c.missing - lost) <= 0.02 * lost, c.missing

@@ -321,17 +321,28 @@ class PairedStamps:
     The count is used only while it is trustworthy: at least ``min_paired`` of the
     images received so far had a companion with the same stamp (a driver that publishes
     ``camera_info`` at its own rate, or latched once, is not counted against).
+
+    Over a link that loses the companions too, the frames lost with their companion are
+    inferred from the companion stream's own stamp gaps (a :class:`GapCounter`): they
+    are the companions lost minus the images that arrived without theirs, and those
+    images count as paired for the trust rule. When no image has arrived at all, the
+    companions alone are the count once ``min_paired_infos`` of them were seen (nothing
+    can pair; the announced frames are all missing).
     """
 
-    def __init__(self, horizon=2.0, max_len=4096, min_paired=0.9):
+    def __init__(self, horizon=2.0, max_len=4096, min_paired=0.9, min_paired_infos=30):
         self.horizon = float(horizon)
         self.min_paired = float(min_paired)
+        self.min_paired_infos = int(min_paired_infos)
+        self.info_gaps = GapCounter(quantile=0.1, hold=3, window=100)   #: companions lost
+        self.infos = 0       #: companion stamps seen
         self._open = collections.OrderedDict()     # companion stamps with no image yet
         self._lost = collections.OrderedDict()     # stamps counted lost (bounded memory)
         self._unpaired = collections.OrderedDict()  # images whose companion is not here yet
         self._max = int(max_len)
         self._newest_info = None
         self._newest_image = None
+        self._last_info = None   # newest companion stamp (for its gaps)
         self.images = 0      #: images seen
         self.paired = 0      #: images whose stamp came on the companion stream
         self.lost = 0        #: companion stamps with no image: frames lost
@@ -341,20 +352,39 @@ class PairedStamps:
         return round(float(t), 6)
 
     @property
+    def _unpaired_images(self):
+        return self.images - self.paired
+
+    @property
     def trusted(self):
         """True while nearly every image had a companion: the count means something."""
-        return self.images >= 5 and self.paired >= self.min_paired * self.images
+        if self.images == 0:
+            return self.infos >= self.min_paired_infos
+        # an image whose companion the companion stream's gaps say was lost is no sign
+        # of a companion at another rate
+        explained = self.paired + min(self._unpaired_images, self.info_gaps.missing)
+        return self.images >= 5 and explained >= self.min_paired * self.images
+
+    @property
+    def lost_with_companion(self):
+        """Frames whose companion was lost too (inferred from the companion stamps)."""
+        return max(0, self.info_gaps.missing - self._unpaired_images)
 
     @property
     def missing(self):
         """Frames lost, or None while the companion stream does not pair with images."""
-        return self.lost if self.trusted else None
+        return self.lost + self.lost_with_companion if self.trusted else None
 
     def info(self, t, now=None):
         """Take a companion (``camera_info``) stamp, arrived at ``now`` on the caller's clock."""
         k = self._key(t)
         if k in self._lost or k in self._open:
             return
+        if self._last_info is not None and k > self._last_info:
+            self.info_gaps.add(k - self._last_info)
+        if self._last_info is None or k > self._last_info:
+            self._last_info = k
+        self.infos += 1
         if self._unpaired.pop(k, None) is not None:
             self.paired += 1        # its image came first
             return
@@ -417,4 +447,4 @@ class PairedStamps:
         self._open.clear()
         self._lost.clear()
         self._unpaired.clear()
-        self._newest_info = self._newest_image = None
+        self._newest_info = self._newest_image = self._last_info = None
