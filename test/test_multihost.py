@@ -171,9 +171,13 @@ def test_split_graph_over_a_good_link_survives_a_5_s_cut(bag, reference, tmp_pat
 
 
 @SPLIT
-def test_bad_link_with_paced_camera_keeps_orientation_flowing(bag, reference, tmp_path):
+@pytest.mark.parametrize('pacing', [6.0, None], ids=['paced', 'unpaced'])
+def test_bad_link_keeps_orientation_flowing_and_counts_every_frame(bag, reference, tmp_path,
+                                                                   pacing):
+    """Paced or not (unpaced, the queue drops camera_info with the frames): orientation
+    arrives and every frame sent is received or counted missing."""
     from orientrack_ros import multihost as M
-    rec = M.run_split(bag, str(tmp_path), condition='bad', pacing=6.0,
+    rec = M.run_split(bag, str(tmp_path), condition='bad', pacing=pacing,
                       domain_id=int(os.environ['ROS_DOMAIN_ID']))
     assert not _ours()
     _discovered(rec)
@@ -185,12 +189,14 @@ def test_bad_link_with_paced_camera_keeps_orientation_flowing(bag, reference, tm
     assert s['orient_received'] >= 0.99 * s['orient_sent'] > 0, report
     _counters_account_for_every_sample(s, report)
     assert s['latency_ms_p50'] < 1000.0, report
-    # some frames get through and are painted; fewer than sent (the link cannot carry them)
-    assert 0 < s['frames_received'] < s['frames_sent'], report
+    # fewer frames than sent get through (the link cannot carry them)
+    assert s['frames_received'] < s['frames_sent'], report
     # every frame sent was received or is counted missing (against camera_info, which
     # gets through where the images do not)
     assert s['frames_received'] + s['missing_input_frames'] >= s['frames_sent'] - 3, report
-    assert s['frames_painted'] > 0 and s['coverage'] > 0, report
+    assert s['frames_received'] + s['missing_input_frames'] <= s['frames_sent'] + 3, report
+    if pacing:   # paced, some frames get through and are painted
+        assert s['frames_painted'] > 0 and s['coverage'] > 0, report
     assert abs(s['frames_painted'] + sum(s['drops'].values()) - s['frames_received']) <= 2, \
         report
     assert s['mosaic_resets'] == 0 and s['ukf_resets'] == 0, report
