@@ -30,7 +30,7 @@ mosaic_node:
     image_reliability: 'auto'
     # 'raw' (sensor_msgs/Image on camera/image_raw) or 'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on camera/image_raw/compressed) (read-only)
     image_transport: 'raw'
-    # frames waiting for the painter at most; more are dropped (oldest first): a slow mosaic sheds frames instead of lagging [1, 1000]
+    # frames waiting for the painter at most; past it one is dropped per new frame (see shed_policy): a slow mosaic sheds frames instead of lagging [1, 1000]
     max_backlog: 3
     # largest change of the correction per frame, rad [0.0, 0.5]
     max_correction_step: 0.25
@@ -40,6 +40,8 @@ mosaic_node:
     max_pending: 10
     # longest a frame waits for its orientation, s (wall time) [0.0, 60.0]
     max_wait: 0.5
+    # a waiting frame less than this (deg) from one around it (waiting or last painted) is a near duplicate [0.0, 180.0]
+    near_duplicate_deg: 1.0
     # 'orientation' (QuaternionStamped on orientation) or 'imu' (sensor_msgs/Imu on imu/data) (read-only)
     orientation_source: 'orientation'
     # JPEG quality of panorama/compressed [1, 100]
@@ -60,6 +62,8 @@ mosaic_node:
     save_on_shutdown: false
     # file for ~/save and save_on_shutdown (.png with alpha = coverage, or .jpg); empty: panorama.png
     save_path: ''
+    # which frame a full backlog drops: near_duplicate (the one that adds least new view: nearest in orientation to a frame around it, counted near_duplicate when nearer than near_duplicate_deg, else painter_busy) or oldest (counted painter_busy)
+    shed_policy: 'near_duplicate'
     # Gaussian smoothing of the output, px (0: none) [0.0, 50.0]
     smooth_sigma: 0.0
     # a backward stamp step longer than this (s) is a time jump: reset [1e-06, 1000000000.0]

@@ -18,6 +18,7 @@ from ..core.panorama import (BLENDS, CORRECTION_GAIN, DEFAULT_BLEND, MAX_CORRECT
                              PROJECTIONS, RECENT_AGE, R_BODY_OPTICAL, REGISTRATIONS, Camera,
                              Mosaic)
 from ..core.registration import REASONS
+from ..core.shedding import SHED_POLICIES, choose_shed
 from ..core.sync import GapCounter, OrientationBuffer, PairedStamps
 from ..io.images import save_panorama  # noqa: F401 (also this module's API)
 from . import conversions as conv
@@ -88,8 +89,17 @@ class MosaicNode(Node):
         self.max_pending = declare(self, 'max_pending', 10, 'frames waiting at most; more '
                                    'are dropped (oldest first)', 1, 1000)
         self.max_backlog = declare(self, 'max_backlog', 3, 'frames waiting for the painter '
-                                   'at most; more are dropped (oldest first): a slow mosaic '
-                                   'sheds frames instead of lagging', 1, 1000)
+                                   'at most; past it one is dropped per new frame (see '
+                                   'shed_policy): a slow mosaic sheds frames instead of '
+                                   'lagging', 1, 1000)
+        self.shed_policy = declare(self, 'shed_policy', 'near_duplicate', 'which frame a full '
+                                   'backlog drops: near_duplicate (the one that adds least new '
+                                   'view: nearest in orientation to a frame around it, counted '
+                                   'near_duplicate when nearer than near_duplicate_deg, else '
+                                   'painter_busy) or oldest (counted painter_busy)')
+        self.near_dup = np.radians(declare(
+            self, 'near_duplicate_deg', 1.0, 'a waiting frame less than this (deg) from one '
+            'around it (waiting or last painted) is a near duplicate', 0.0, 180.0))
         span = declare(self, 'buffer_length', 10.0, 'orientation history kept, s', 0.1, 3600.0,
                        read_only=True)
         gap = declare(self, 'max_interp_gap', 0.1, 'orientations further apart than this (s) '
@@ -123,6 +133,9 @@ class MosaicNode(Node):
         if self.registration not in REGISTRATIONS:
             raise SystemExit(f'registration must be one of {", ".join(REGISTRATIONS)}, got '
                              f'{self.registration!r}')
+        if self.shed_policy not in SHED_POLICIES:
+            raise SystemExit(f'shed_policy must be one of {", ".join(SHED_POLICIES)}, got '
+                             f'{self.shed_policy!r}')
         if self.source not in ('orientation', 'imu'):
             raise SystemExit(f"orientation_source must be 'orientation' or 'imu', got "
                              f'{self.source!r}')
@@ -137,6 +150,7 @@ class MosaicNode(Node):
         self.buffer = OrientationBuffer(span, max_gap=gap)
         self.pending = collections.deque()   # frames waiting for their orientation
         self.ready = collections.deque()     # frames with orientation, waiting for the painter
+        self._handed_q = None                # orientation of the last frame the painter took
         self._lock = threading.RLock()
         self._work = threading.Condition(self._lock)
         self._paint_lock = threading.Lock()
@@ -209,7 +223,7 @@ class MosaicNode(Node):
                              'register_age', 'recent_age',
                              'orientation_source', 'hfov_deg', 'fx', 'fy', 'cx', 'cy',
                              'use_camera_info', 'time_offset', 'max_wait', 'max_pending',
-                             'max_backlog',
+                             'max_backlog', 'shed_policy', 'near_duplicate_deg',
                              'buffer_length', 'max_interp_gap', 'publish_rate', 'save_path',
                              'save_on_shutdown', 'image_reliability', 'image_depth',
                              'image_transport', 'panorama_jpeg_quality'])
@@ -225,6 +239,8 @@ class MosaicNode(Node):
                 return result(False, f'blend must be one of {BLENDS}')
             if p.name == 'registration' and p.value not in REGISTRATIONS:
                 return result(False, f'registration must be one of {REGISTRATIONS}')
+            if p.name == 'shed_policy' and p.value not in SHED_POLICIES:
+                return result(False, f'shed_policy must be one of {SHED_POLICIES}')
         return result(True)
 
     def _apply(self, params):
@@ -247,17 +263,20 @@ class MosaicNode(Node):
                 self.mosaic.max_correction_step = p.value
             elif p.name == 'smooth_sigma':
                 self.smooth = self.mosaic.smooth_sigma = p.value
+            elif p.name == 'near_duplicate_deg':
+                self.near_dup = np.radians(p.value)
             elif p.name in ('time_offset', 'max_wait', 'hfov_deg', 'use_camera_info',
                             'time_jump_threshold', 'reset_canvas_on_time_jump', 'save_path',
                             'save_on_shutdown', 'max_pending', 'max_backlog',
-                            'panorama_jpeg_quality'):
+                            'panorama_jpeg_quality', 'shed_policy'):
                 attr = {'time_offset': 'time_offset', 'max_wait': 'max_wait',
                         'hfov_deg': 'hfov', 'use_camera_info': 'use_info',
                         'time_jump_threshold': 'jump_back',
                         'reset_canvas_on_time_jump': 'reset_on_jump',
                         'save_path': 'save_path', 'save_on_shutdown': 'save_on_shutdown',
                         'max_pending': 'max_pending', 'max_backlog': 'max_backlog',
-                        'panorama_jpeg_quality': 'jpeg_quality'}[p.name]
+                        'panorama_jpeg_quality': 'jpeg_quality',
+                        'shed_policy': 'shed_policy'}[p.name]
                 setattr(self, attr, p.value)
                 self._cam = None
             elif p.name in ('fx', 'fy', 'cx', 'cy'):
@@ -273,6 +292,7 @@ class MosaicNode(Node):
                 self.drops.drop('reset', 'frame pending at a reset')
             self.pending.clear()
             self.ready.clear()
+            self._handed_q = None
             self._last_img_stamp = None
         with self._paint_lock:
             if canvas:
@@ -423,12 +443,24 @@ class MosaicNode(Node):
                     self.drops.drop(f'orientation_{why}', f'no orientation for the frame at '
                                     f'{t:.3f} s ({why})')
                     continue
-                if len(self.ready) >= self.max_backlog:
-                    self.ready.popleft()
-                    self.drops.drop('painter_busy', f'painting cannot keep up: more than '
-                                    f'{self.max_backlog} frames waiting to be painted')
                 self.ready.append((rgb, q, stamp))
+                while len(self.ready) > self.max_backlog:
+                    self._shed()
                 self._work.notify()
+
+    def _shed(self):
+        """Drop one frame of the painter's queue (lock held): the one ``shed_policy`` picks."""
+        k, near = choose_shed(self._handed_q, [f[1] for f in self.ready], self.near_dup,
+                              self.shed_policy)
+        del self.ready[k]
+        if near:
+            self.drops.drop('near_duplicate', f'painting cannot keep up: more than '
+                            f'{self.max_backlog} frames waiting to be painted; shed one that '
+                            f'turned less than {np.degrees(self.near_dup):g} deg from a '
+                            f'neighbour')
+        else:
+            self.drops.drop('painter_busy', f'painting cannot keep up: more than '
+                            f'{self.max_backlog} frames waiting to be painted')
 
     def _expire_pending(self):
         now = time.monotonic()
@@ -452,6 +484,7 @@ class MosaicNode(Node):
                 if self._stop_render:
                     return
                 rgb, q, stamp = self.ready.popleft()
+                self._handed_q = q
             with self._paint_lock:
                 self._paint(rgb, q, stamp)
 
@@ -563,6 +596,7 @@ class MosaicNode(Node):
                                    is not None else 'none'),
             'pending': len(self.pending),
             'backlog': len(self.ready),
+            'shed_policy': self.shed_policy,
             'image_rate_hz': f'{rate:.1f}',
             'orientations_received': self.orient_in,
             'missing_orientations': self.orient_gaps.missing,
