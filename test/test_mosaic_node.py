@@ -312,3 +312,103 @@ def test_warm_up_leaves_nothing_to_compile_for_the_first_frames():
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == '[]', out.stdout
+
+
+def test_a_slow_mosaic_sheds_repeated_views_and_keeps_the_new_ones(tmp_path):
+    """Rest, a quick turn (two frames), rest, in bursts faster than the painter.
+
+    The 8192 x 4096 canvas makes each frame take tens of ms to paint, so each burst of
+    14 frames (160 x 120) arrives while one is painted: most are shed. The frames at
+    rest repeat the view painted before; the two of each turn show a strip of the world
+    no other frame shows. Shedding the oldest (the policy before) loses them and leaves
+    holes; shedding near duplicates keeps them.
+    """
+    cw, ch = 8192, 4096
+    node = NodeProcess('mosaic_node', [
+        '--ros-args', '-p', f'width:={cw}', '-p', f'height:={ch}', '-p', "registration:='off'",
+        '-p', 'publish_rate:=0.2', '-p', 'diagnostics_period:=0.2',
+        '-p', 'image_reliability:=reliable', '-p', 'image_depth:=100',
+        '-p', f'save_path:={tmp_path / "pano.png"}', '-p', 'hfov_deg:=60.0'],
+        log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        diags = peer.collect(DiagnosticArray, '/diagnostics')
+        pq = peer.node.create_publisher(QuaternionStamped, 'orientation',
+                                        QoSProfile(depth=5000,
+                                                   reliability=ReliabilityPolicy.RELIABLE))
+        pi = peer.node.create_publisher(Image, 'camera/image_raw', RELIABLE)
+        assert peer.wait_for_subscriber(pi, 60) and peer.wait_for_subscriber(pq), \
+            node.output()
+        assert peer.wait_for(lambda: diags, 60), node.output()
+
+        def d():
+            return diagnostics_values(diags, 'panorama')
+
+        # frames 20 ms apart (stamps), each burst: 6 at rest, 40 and 80 deg further, 6 at
+        # rest 120 deg further (at rest: 0.03 deg of jitter)
+        rng = np.random.default_rng(5)
+        bursts = [np.concatenate([120.0 * b + rng.normal(0.0, 0.03, 6),
+                                  [120.0 * b + 40.0, 120.0 * b + 80.0],
+                                  120.0 * (b + 1) + rng.normal(0.0, 0.03, 6)])
+                  for b in range(3)]
+        yaw = np.concatenate(bursts)
+        tf = 600.0 + 0.02 * np.arange(yaw.size)
+        ts = np.round(np.arange(tf[0] - 0.1, tf[-1] + 0.1, 0.005), 6)
+
+        def orientation(t):
+            y = np.radians(np.interp(t, tf, yaw))
+            return quat.from_euler(np.stack([np.zeros_like(y), np.zeros_like(y), y], -1))
+        scene = P.procedural_scene(1024, 512, seed=3)
+        frames = [img_msg(t, P.render_view(scene, orientation(np.array([t]))[0], CAM,
+                                           supersample=1)) for t in tf]
+        qs = orientation(ts)
+        sent_q = sent_f = 0
+        for b in range(3):
+            first, last = 14 * b, 14 * b + 13
+            # the orientation first (every frame finds its own: none waits), then the
+            # frames back to back
+            sel = (ts <= tf[last] + 0.05) if b < 2 else np.ones(ts.size, bool)
+            sel[:sent_q] = False
+            for k in np.nonzero(sel)[0]:
+                pq.publish(q_msg(ts[k], qs[k]))
+            sent_q += int(np.count_nonzero(sel))
+            assert peer.wait_for(lambda: d().get('orientations_received') == str(sent_q),
+                                 20), (d(), sent_q)
+            for m in frames[first:last + 1]:
+                pi.publish(m)
+            sent_f += 14
+            assert peer.wait_for(lambda: (
+                int(d().get('frames_painted', 0)) + int(d().get('dropped', 0)) == sent_f
+                and d().get('backlog') == '0' and d().get('pending') == '0'), 30), \
+                (d(), sent_f, node.output()[-3000:])
+        cli = peer.node.create_client(Trigger, '/mosaic_node/save')
+        assert cli.wait_for_service(20)
+        fut = cli.call_async(Trigger.Request())
+        assert peer.wait_for(fut.done, 30) and fut.result().success, node.output()[-3000:]
+        v = d()
+    finally:
+        peer.close()
+        node.stop()
+    painted = cv2.imread(str(tmp_path / 'pano.png'), cv2.IMREAD_UNCHANGED)[:, :, 3] > 0
+    # every frame's footprint on a canvas 8 times coarser
+    f = 8
+    painted = painted.reshape(ch // f, f, cw // f, f).mean(axis=(1, 3)) > 0.5
+
+    def footprint(y):
+        m = P.Mosaic(cw // f, ch // f, blend='overwrite', registration='off')
+        m.add(np.full((CAM.height, CAM.width, 3), 200, np.uint8),
+              orientation(np.array([tf[np.argmin(np.abs(yaw - y))]]))[0], CAM)
+        return m.wsum > 0
+    turns = [120.0 * b + o for b in range(3) for o in (40.0, 80.0)]
+    foot = {y: footprint(y) for y in [120.0 * b for b in range(4)] + turns}
+    for y in turns:
+        others = np.any([m for z, m in foot.items() if z != y], axis=0)
+        alone = foot[y] & ~others          # the strip only this frame shows
+        assert np.count_nonzero(alone) > 1000
+        assert np.mean(painted[alone]) > 0.95, (y, np.mean(painted[alone]), v)
+    assert not np.any(painted & ~np.any(list(foot.values()), axis=0))
+    # ... the shed frames were the repeats: counted as near duplicates, and they were many
+    shed = int(v.get('drops.near_duplicate', 0))
+    assert shed >= 10 and 'drops.painter_busy' not in v, v
+    assert int(v['frames_painted']) + shed == sent_f == int(v['frames_received']), v
+    assert v['dropped'] == str(shed), v
