@@ -186,3 +186,60 @@ def collect_diagnostics(node):
                 st.level, bytes) else int(st.level)
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 50)
     return diags
+
+
+CGROUP_CPU = '/sys/fs/cgroup/cpu'
+
+
+class CpuQuota:
+    """A cgroup v1 CPU group of its own, limited to ``fraction`` of one core.
+
+    Processes started with :meth:`command` join it before they exec; :meth:`remove`
+    (also on exit from the ``with`` block) stops waiting for them and deletes it.
+    """
+
+    def __init__(self, fraction, period_ms):
+        self.path = os.path.join(CGROUP_CPU, f'orientrack_bench_{os.getpid()}_{time.time_ns()}')
+        os.mkdir(self.path)
+        try:
+            period = int(period_ms * 1000)
+            with open(os.path.join(self.path, 'cpu.cfs_period_us'), 'w') as f:
+                f.write(str(period))
+            with open(os.path.join(self.path, 'cpu.cfs_quota_us'), 'w') as f:
+                f.write(str(max(1000, int(period * fraction))))
+        except OSError:
+            self.remove()
+            raise
+
+    def command(self, argv):
+        """argv wrapped so that the process joins the group before it starts."""
+        procs = os.path.join(self.path, 'cgroup.procs')
+        return ['/bin/sh', '-c', f'echo $$ > {procs} && exec "$@"', 'sh', *argv]
+
+    def throttled(self):
+        """(periods throttled, s throttled) so far."""
+        vals = {}
+        with open(os.path.join(self.path, 'cpu.stat')) as f:
+            for line in f:
+                k, v = line.split()
+                vals[k] = int(v)
+        return vals.get('nr_throttled', 0), vals.get('throttled_time', 0) * 1e-9
+
+    def remove(self):
+        """Delete the group (its processes must have ended; waits up to 10 s)."""
+        end = time.time() + 10
+        while os.path.isdir(self.path):
+            try:
+                os.rmdir(self.path)
+            except OSError:
+                if time.time() > end:
+                    raise
+                time.sleep(0.1)
+
+    def __enter__(self):
+        """Return self."""
+        return self
+
+    def __exit__(self, *exc):
+        """Remove the group."""
+        self.remove()
