@@ -10,12 +10,14 @@ Capacity on a slow machine: ``--cpu-quota 0.2`` runs the node in a cgroup (v1, n
 root, removed whatever happens) limited to 20 % of one core; ``--sizes 320x240,640x480``
 runs one size after the other and prints a table per size: frames offered / received /
 painted, dropped by reason, paint p50 / p99, the capacity (frames/s painted over the
-feed when frames were shed; ``>= fps`` when none was) and the panorama's coverage against
-the coverage of every offered frame (painted locally: the holes shedding left).
+feed when more than 5 % of the frames offered were not painted; else ``>= fps``) and the
+panorama's coverage against the coverage of every offered frame (painted locally: the
+holes shedding left).
 ``--policies near_duplicate,oldest`` runs each ``shed_policy`` (the node parameter) for
-comparison; ``--motion rest_turn`` moves the camera in quick 120 deg turns between 2 s
-rests (``pan``, the default: a steady turn of 18 deg/s with a tilt wave); ``--out DIR``
-keeps each run's panorama (PNG, alpha = coverage).
+comparison; ``--motion rest_turn`` moves the camera in quick 120 deg turns
+(``--turn-seconds``, default 0.5) between 2 s rests (``pan``, the default: a steady turn
+of 18 deg/s with a tilt wave); ``--out DIR`` keeps each run's panorama (PNG, alpha =
+coverage).
 
 Run: ``.venv/bin/python benchmarks/mosaic_rate.py --seconds 60``;
 ``--fps 20 --seconds 30 --sizes 320x240,640x480 --cpu-quota 0.2 --motion rest_turn
@@ -42,14 +44,16 @@ from _common import CpuQuota, collect_diagnostics, start_driver  # noqa: E402
 TRAJECTORY = r'''
 import numpy as np
 from orientrack_ros.core import quaternion as quat
-PERIOD = {'pan': 20.0, 'rest_turn': 7.5}
-def traj(t, motion):
+def period(motion, turn):
+    return 20.0 if motion == 'pan' else 3 * (2.0 + turn)
+def traj(t, motion, turn=0.5):
     t = np.asarray(t, float)
     if motion == 'pan':
         return quat.from_euler(np.stack([0.05 * np.sin(2 * np.pi * t / 5), 0.25 * np.sin(
-            2 * np.pi * t / 10), 2 * np.pi * t / PERIOD['pan']], -1))
-    # rest 2 s, turn 120 deg in 0.5 s (smooth start and stop), rest, ...
-    k, s = np.floor(t / 2.5), np.clip((np.mod(t, 2.5) - 2.0) / 0.5, 0.0, 1.0)
+            2 * np.pi * t / 10), 2 * np.pi * t / period('pan', turn)], -1))
+    # rest 2 s, turn 120 deg in `turn` s (smooth start and stop), rest, ...
+    c = 2.0 + turn
+    k, s = np.floor(t / c), np.clip((np.mod(t, c) - 2.0) / turn, 0.0, 1.0)
     yaw = np.radians(120.0) * (k + s * s * (3 - 2 * s))
     return quat.from_euler(np.stack([np.zeros_like(t), np.zeros_like(t), yaw], -1))
 '''
@@ -61,11 +65,11 @@ from geometry_msgs.msg import QuaternionStamped
 from sensor_msgs.msg import Image
 from orientrack_ros.core import panorama as P
 fps, seconds, w, h = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-motion = sys.argv[5]
+motion, turn = sys.argv[5], float(sys.argv[6])
 QRATE = 200.0
 r = P.ViewRenderer(P.procedural_scene(seed=0), P.Camera.from_hfov(w, h, 60.0))
-frames = [r.render(q).tobytes() for q in traj(np.arange(int(PERIOD[motion] * fps)) / fps,
-                                             motion)]
+frames = [r.render(q).tobytes() for q in traj(
+    np.arange(int(round(period(motion, turn) * fps))) / fps, motion, turn)]
 rclpy.init()
 node = rclpy.create_node('mosaic_driver')
 rel = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -90,7 +94,7 @@ while nf < int(seconds * fps):
     if tq <= tf:
         s = t0w + tq
         qm.header.stamp.sec = int(s); qm.header.stamp.nanosec = int((s - int(s)) * 1e9)
-        q = traj(tq, motion)
+        q = traj(tq, motion, turn)
         qm.quaternion.x, qm.quaternion.y, qm.quaternion.z, qm.quaternion.w = q.tolist()
         pq.publish(qm)
         nq += 1
@@ -107,7 +111,7 @@ time.sleep(2.0)
 CANVAS = (2048, 1024)   # mosaic_node's default canvas
 
 
-def reference_coverage(w, h, fps, seconds, motion):
+def reference_coverage(w, h, fps, seconds, motion, turn):
     """(H, W) bool: the canvas pixels some offered frame shows (every frame painted)."""
     from orientrack_ros.core import panorama as P
     scope = {}
@@ -117,7 +121,7 @@ def reference_coverage(w, h, fps, seconds, motion):
     cam = P.Camera.from_hfov(w // s, h // s, 60.0)
     m = P.Mosaic(*CANVAS, blend='overwrite', registration='off')
     white = np.full((cam.height, cam.width, 3), 200, np.uint8)
-    for q in scope['traj'](np.arange(int(seconds * fps)) / fps, motion):
+    for q in scope['traj'](np.arange(int(seconds * fps)) / fps, motion, turn):
         m.add(white, q, cam)
     return m.wsum > 0
 
@@ -141,7 +145,7 @@ def run(a, w, h, policy, quota, out_png):
     rclpy.init()
     node = rclpy.create_node('mosaic_monitor')
     try:
-        driver = start_driver(DRIVER, (a.fps, a.seconds, w, h, a.motion), env)
+        driver = start_driver(DRIVER, (a.fps, a.seconds, w, h, a.motion, a.turn_seconds), env)
         diags = collect_diagnostics(node)
         proc = psutil.Process(mosaic.pid)
         proc.cpu_percent(None)
@@ -201,6 +205,8 @@ def main():
     ap.add_argument('--policies', default='near_duplicate',
                     help='shed_policy values to run, comma-separated (near_duplicate, oldest)')
     ap.add_argument('--motion', choices=('pan', 'rest_turn'), default='pan')
+    ap.add_argument('--turn-seconds', type=float, default=0.5,
+                    help='rest_turn: each 120 deg turn takes this long (2 s rests)')
     ap.add_argument('--out', metavar='DIR', help='keep the panoramas (PNG) here')
     a = ap.parse_args()
     sizes = [tuple(int(v) for v in s.split('x')) for s in a.sizes.split(',')]
@@ -208,16 +214,18 @@ def main():
     out = a.out or tempfile.mkdtemp(prefix='mosaic_rate_')
     os.makedirs(out, exist_ok=True)
     quota_s = f'{a.cpu_quota:g} of a core' if a.cpu_quota is not None else 'unthrottled'
-    print(f'mosaic_node {quota_s}; {a.motion} motion; {a.fps:g} frames/s for {a.seconds:g} s; '
+    motion_s = a.motion + (f' ({a.turn_seconds:g} s turns)' if a.motion == 'rest_turn' else '')
+    print(f'mosaic_node {quota_s}; {motion_s} motion; {a.fps:g} frames/s for {a.seconds:g} s; '
           f'{os.cpu_count()} cores; load average {os.getloadavg()[0]:.2f} at the start')
     for w, h in sizes:
-        ref = reference_coverage(w, h, a.fps, a.seconds, a.motion)
+        ref = reference_coverage(w, h, a.fps, a.seconds, a.motion, a.turn_seconds)
         # pixels well inside what the frames show (registration may move the node's
         # frames a pixel or two): a hole there is a frame that was not painted
         inner = cv2.erode(ref.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
         rows = []
         for policy in policies:
-            png = os.path.join(out, f'{w}x{h}_{a.motion}_{policy}_'
+            motion = a.motion + (f'{a.turn_seconds:g}' if a.motion == 'rest_turn' else '')
+            png = os.path.join(out, f'{w}x{h}_{motion}_{policy}_'
                                f'{"q" + format(a.cpu_quota, "g") if a.cpu_quota else "free"}.png')
             if os.path.exists(png):
                 os.remove(png)
@@ -235,7 +243,7 @@ def main():
             print(f'  {w}x{h} {policy}: {r["sent"]}; exit code {r["code"]}; panorama {png}',
                   flush=True)
         offered = int(a.seconds * a.fps)
-        print(f'\n{w}x{h}, {quota_s}, {a.motion}, {a.fps:g} frames/s offered for '
+        print(f'\n{w}x{h}, {quota_s}, {motion_s}, {a.fps:g} frames/s offered for '
               f'{a.seconds:g} s (coverage of every offered frame {ref.mean() * 100:.1f} %)')
         print('| shed_policy | offered | received | painted | dropped by reason | '
               'paint p50 / p99 ms | capacity frames/s | coverage | holes | CPU | load |')
@@ -243,9 +251,11 @@ def main():
         for r in rows:
             m, fed = r['m'], r['fed']
             drops = {k[6:]: v for k, v in m.items() if k.startswith('drops.')}
-            shed = int(fed.get('drops.near_duplicate', 0)) + int(fed.get('drops.painter_busy',
-                                                                         0))
-            cap = (f'{int(fed.get("frames_painted", 0)) / a.seconds:.1f}' if shed
+            # more than 5 % of the offered frames not painted (shed by the node, or lost
+            # before it: its executor too slow to take them) is more than it can paint; a
+            # few frames shed in a burst (the machine busy elsewhere) is keeping up
+            painted = int(fed.get('frames_painted', 0))
+            cap = (f'{painted / a.seconds:.1f}' if painted < 0.95 * offered
                    else f'>= {a.fps:g}')
             cov = '-' if r['cov'] is None else f'{r["cov"] * 100:.1f} %'
             holes = '-' if r['holes'] is None else f'{r["holes"] * 100:.2f} %'

@@ -65,8 +65,8 @@ def mosaic(tmp_path):
         '-p', 'diagnostics_period:=0.2', '-p', 'image_reliability:=reliable',
         '-p', 'image_depth:=100', '-p', f'save_path:={tmp_path / "pano.png"}',
         '-p', 'save_on_shutdown:=true', '-p', f'hfov_deg:={60.0}',
-        # a slow or loaded machine lags instead of shedding frames (painter_busy): the
-        # tests count every frame they send
+        # a slow or loaded machine lags instead of shedding frames (near_duplicate or
+        # painter_busy): the tests count every frame they send
         '-p', 'max_backlog:=100'], log_dir=str(tmp_path))
     peer = Spinner()
     g = {'node': node, 'peer': peer, 'tmp': tmp_path,
@@ -182,7 +182,7 @@ def test_bad_images_are_counted_by_reason_and_good_ones_still_work(mosaic):
               img_msg(200.27, good, 'bgra8', pad=4),
               img_msg(200.28, cv2.resize(good, (80, 60)), 'rgba8')):
         g['img'].publish(m)
-        time.sleep(0.1)   # a camera's pace: a burst would be shed as painter_busy
+        time.sleep(0.1)   # a camera's pace: a burst could be shed
     d = g['peer'].wait_for(lambda: diag(g) if int(diag(g).get('frames_painted', 0)) >= 5
                            else None, 10)   # the first frame and the four good ones
     assert d, (diag(g), g['node'].output())
