@@ -374,9 +374,16 @@ def test_a_slow_mosaic_sheds_repeated_views_and_keeps_the_new_ones(tmp_path):
             sent_q += int(np.count_nonzero(sel))
             assert peer.wait_for(lambda: d().get('orientations_received') == str(sent_q),
                                  20), (d(), sent_q)
+            if b == 0:
+                # one frame painted first: with nothing painted yet, four frames waiting
+                # at once 40 deg apart (rest, turn, turn, rest) are all new views and one
+                # of them must go
+                pi.publish(frames[0])
+                assert peer.wait_for(lambda: d().get('frames_painted') == '1', 30), d()
+                first, sent_f = 1, 1
             for m in frames[first:last + 1]:
                 pi.publish(m)
-            sent_f += 14
+            sent_f += last + 1 - first
             assert peer.wait_for(lambda: (
                 int(d().get('frames_painted', 0)) + int(d().get('dropped', 0)) == sent_f
                 and d().get('backlog') == '0' and d().get('pending') == '0'), 30), \
