@@ -97,9 +97,10 @@ rclpy.shutdown()
 
 
 # ukf_node with cProfile on from the end of its constructor (start-up and kernel loading
-# left out) to its shutdown
+# left out) to its shutdown; the input thread has a profile of its own (FILE.input)
 PROFILED_NODE = r'''
 import cProfile, sys, time
+from orientrack_ros.nodes import common as C
 from orientrack_ros.nodes import ukf_node as U
 out = sys.argv.pop(1)
 prof = cProfile.Profile(time.thread_time)  # CPU time of the main thread
@@ -108,6 +109,16 @@ def profiled_init(self, *a, **k):
     init(self, *a, **k)
     prof.enable()
 U.UkfNode.__init__ = profiled_init
+run = C.InputThread._run
+def profiled_run(self):
+    p = cProfile.Profile(time.thread_time)   # CPU time of the input thread
+    p.enable()
+    try:
+        run(self)
+    finally:
+        p.disable()
+        p.dump_stats(out + '.input')
+C.InputThread._run = profiled_run
 try:
     U.main()
 finally:
@@ -300,7 +311,8 @@ def main():
     ap.add_argument('--cpu-period-ms', type=float, default=10.0,
                     help='cgroup CFS period (the node runs quota x period of every period)')
     ap.add_argument('--profile', metavar='FILE',
-                    help='run the node under cProfile, write its profile to FILE')
+                    help='run the node under cProfile, write its profile to FILE (its input '
+                    'thread\'s to FILE.input)')
     ap.add_argument('--save-stamps', metavar='FILE.npy',
                     help='save the stamps of the imu/data outputs received (numpy)')
     ap.add_argument('--save-sent-stamps', metavar='FILE.npy',

@@ -230,23 +230,28 @@ class GapCounter:
         # the lower bound also from all the steps so far: a catch-up burst can fill the
         # window, never the whole history
         lo = 0.25 * max(mean, self._t / max(self._n, 1))
-        best = []
         # (quantiles up to 0.95: at 5 kHz stamped at publish time most steps can be
-        # catch-up steps, the one-period steps a minority above them)
-        for c in np.unique(np.quantile(steps, np.linspace(0.02, 0.95, 24))):
-            if not lo <= c <= 1.05 * mean:
-                continue
-            near = steps[(steps >= 0.5 * c) & (steps <= 1.5 * c)]
-            c = float(np.median(near)) if near.size else float(c)
-            near = steps[np.abs(steps - c) <= 0.03 * c]   # the cluster itself
-            c = float(np.median(near)) if near.size else c
-            if not lo <= c <= 1.05 * mean:
-                continue
-            r = steps[steps >= 0.5 * c] / c
-            if r.size < 0.2 * steps.size:
-                continue
-            k = np.round(r)
-            best.append((float(np.mean(np.abs(r - k) < 0.2)), c))
+        # catch-up steps, the one-period steps a minority above them). Every candidate at
+        # once, on the sorted steps: a median of the steps in a range is that of a slice
+        # (this runs every 256 samples in the input path of a 5 kHz node)
+        steps = np.sort(steps)
+        n = steps.size
+        c = np.unique(np.quantile(steps, np.linspace(0.02, 0.95, 24)))
+        c = c[(lo <= c) & (c <= 1.05 * mean)]
+        for lo_f, hi_f in ((0.5, 1.5), (0.97, 1.03)):   # the steps near c, then its cluster
+            a = np.searchsorted(steps, lo_f * c, 'left')
+            b = np.searchsorted(steps, hi_f * c, 'right')
+            has = b > a
+            mid = np.where(has, (a + b - 1) // 2, 0)
+            c = np.where(has, 0.5 * (steps[mid] + steps[np.where(has, (a + b) // 2, 0)]), c)
+        c = c[(lo <= c) & (c <= 1.05 * mean)]
+        longer = steps[None, :] >= 0.5 * c[:, None]
+        count = longer.sum(axis=1)
+        r = steps[None, :] / c[:, None]
+        hit = (np.abs(r - np.round(r)) < 0.2) & longer
+        keep = count >= 0.2 * n
+        best = [(float(h) / float(k), float(cc))
+                for h, k, cc in zip(hit.sum(axis=1)[keep], count[keep], c[keep])]
         if not best:   # nothing periodic: the mean step (undercounts, never explodes)
             if self._stable:
                 return     # ... unless a period has settled: keep it
