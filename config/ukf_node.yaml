@@ -42,8 +42,12 @@ ukf_node:
     init_tilt_std: 0.05
     # initial yaw std, rad [1e-06, 3.2]
     init_yaw_std: 0.01
-    # QoS depth of imu/data_raw (50 ms at 1 kHz) [1, 10000] (read-only)
-    input_depth: 50
+    # input rate above which input_batch_wait applies [0.0, 1000000.0] (read-only)
+    input_batch_above_hz: 2000.0
+    # while the input comes faster than input_batch_above_hz, the input thread wakes at most once per this many s and takes every sample waiting (less CPU per sample, up to this much more latency; 0: wake for every sample) [0.0, 0.1] (read-only)
+    input_batch_wait: 0.001
+    # QoS depth of imu/data_raw (200 ms at 1 kHz) [1, 10000] (read-only)
+    input_depth: 200
     # QoS reliability of imu/data_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort (REP-2003 sensor data) or reliable (read-only)
     input_reliability: 'auto'
     # |a| above this (m/s^2) is absurd: dropped [1.0, 10000.0]

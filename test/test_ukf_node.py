@@ -276,3 +276,64 @@ def test_serialized_fast_path_matches_rclpy_messages():
         got = deserialize_message(qs.make(sec, nsec, q), QuaternionStamped)
         want = conv.make_quaternion_stamped(m.header.stamp, frame or 'odom', q)
         assert serialize_message(got) == serialize_message(want)
+
+
+def test_input_rate_counts_the_last_window_only(monkeypatch):
+    """/diagnostics' input_rate_hz: the samples of the last ``span`` s, at any input rate."""
+    from orientrack_ros.nodes import common
+    now = [100.0]
+    monkeypatch.setattr(common.time, 'perf_counter', lambda: now[0])
+    w = common.RateWindow(span=2.0)
+    for _ in range(4000):            # 1 kHz for 4 s, in batches of 2
+        w.add(2)
+        now[0] += 0.002
+    assert w.rate() == pytest.approx(1000.0, rel=0.01)
+    now[0] += 1.0                    # input stops: half the window is empty
+    assert w.rate() == pytest.approx(500.0, rel=0.01)
+    now[0] += 1.5
+    assert w.rate() == 0.0
+    w.add(7)
+    assert w.rate() == pytest.approx(3.5)
+
+
+def test_fast_input_is_taken_in_batches_and_every_sample_still_published(tmp_path):
+    """Above input_batch_above_hz the node wakes once per input_batch_wait, loses nothing."""
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable',
+                                    '-p', 'input_depth:=1000',
+                                    # a 200 Hz stream counts as fast here; 20 ms between
+                                    # wake-ups: about four samples per wake-up
+                                    '-p', 'input_batch_above_hz:=50.0',
+                                    '-p', 'input_batch_wait:=0.02'],
+                       log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
+             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000)}
+        assert peer.wait_for_subscriber(g['pub']), node.output()
+        assert peer.wait_for(lambda: g['diag'], 20), node.output()
+        d = imu_samples(SynthConfig(duration=6.0, imu_rate=200.0, seed=4))
+        t = d['t'] + 1000.0
+        seen_on = False
+        for k in range(len(t)):
+            g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+            time.sleep(0.005)
+            if k % 100 == 0:
+                seen_on = seen_on or diag(g).get('input_batching') == 'on'
+        expected = len(t) - (int(np.sum(t - t[0] < 1.0)) + 1)
+        assert peer.wait_for(lambda: diag(g).get('published') == str(expected), 20), \
+            (diag(g), expected)
+        assert seen_on, diag(g)
+        assert float(diag(g)['batch_mean']) >= 2.0, diag(g)
+        assert diag(g)['received'] == str(len(t)) and diag(g)['missing_input_samples'] == '0'
+        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+        stamps = np.array([stamp_of(m) for m in g['q']])
+        assert np.all(np.diff(stamps) > 0)
+        idx = np.searchsorted(t, stamps - 1e-7)
+        q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                      for m in g['q']])
+        assert orientation_errors(q, d['q'][idx]).total < 2.0
+    finally:
+        peer.close()
+        assert node.stop() == 0, node.output()

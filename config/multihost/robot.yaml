@@ -16,7 +16,7 @@ ukf_node:
     # the replay's /clock; set false with live drivers
     use_sim_time: true
     input_reliability: 'auto'
-    input_depth: 50
+    input_depth: 200
 bag_replay:
   ros__parameters:
     # start when ukf_node and the station's mosaic_node are matched across the link

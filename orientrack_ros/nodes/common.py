@@ -58,7 +58,7 @@ class LatencyStats:
         n = min(self._n, self._buf.shape[0])
         if n == 0:
             return [0.0 for _ in ps]
-        return [float(np.percentile(self._buf[:n], p)) * 1e3 for p in ps]
+        return [float(v) * 1e3 for v in np.percentile(self._buf[:n], ps)]
 
 
 class RateWindow:
@@ -67,18 +67,20 @@ class RateWindow:
     def __init__(self, span=2.0):
         self.span = float(span)
         self._events = collections.deque()
+        self._total = 0      # sum of the counts in _events: rate() costs no pass over them
 
     def add(self, n):
         """Record n samples received now."""
         self._events.append((time.perf_counter(), n))
+        self._total += n
 
     def rate(self):
         """Return the samples per second over the window."""
         now = time.perf_counter()
         ev = self._events
         while ev and now - ev[0][0] > self.span:
-            ev.popleft()
-        return sum(n for _, n in ev) / self.span
+            self._total -= ev.popleft()[1]
+        return self._total / self.span
 
 
 def make_executor(context=None):
@@ -280,14 +282,30 @@ class InputThread:
     tens of microseconds each (measured in ``benchmarks/node_rate.py``), which past
     1 kHz is most of a node's time. The node's timers and services stay in its
     executor; ``handle`` runs in this thread, so what it shares with them needs a lock.
+
+    While the input comes faster than ``batch_above_hz`` (measured over 0.1 s), the thread
+    wakes at most once per ``batch_wait`` s: past a few kHz every wake-up (the wait set, the
+    GIL, a numpy call per batch) costs more than the samples, and taking them a few at a
+    time cuts the CPU per sample by a third (``benchmarks/node_rate.py --rate 5000``) for
+    at most ``batch_wait`` more latency. It never waits so long that more than a quarter of
+    the reader queue (``depth``) would fill meanwhile.
     """
 
-    def __init__(self, node, adaptive, msg_type, handle, limit, name='input'):
+    def __init__(self, node, adaptive, msg_type, handle, limit, name='input', batch_wait=0.0,
+                 batch_above_hz=0.0, depth=None):
         import threading
         self._node, self._adaptive, self._type = node, adaptive, msg_type
         self._handle, self._limit = handle, int(limit)
+        self._batch_wait, self._batch_above = float(batch_wait), float(batch_above_hz)
+        self._depth = int(limit if depth is None else depth)
+        self.rate = 0.0      #: input rate (messages/s) measured over the last 0.1 s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    @property
+    def batching(self):
+        """Whether the thread now waits ``batch_wait`` between wake-ups (fast input)."""
+        return self._batch_wait > 0.0 and self.rate > self._batch_above
 
     def start(self):
         """Start waiting."""
@@ -304,6 +322,7 @@ class InputThread:
         ctx = self._node.context
         ws, ws_sub = None, None
         msg_type, limit, stop = self._type, self._limit, self._stop
+        t_rate, n_rate = time.perf_counter(), 0
         while not stop.is_set():
             sub = self._adaptive.sub     # replaced when the reliability switches
             batch = []
@@ -327,6 +346,9 @@ class InputThread:
                 time.sleep(0.01)   # a subscription being replaced: take the new one
                 continue
             if batch:
+                n_rate += len(batch)
+                if t_in - t_rate >= 0.1:
+                    self.rate, t_rate, n_rate = n_rate / (t_in - t_rate), t_in, 0
                 try:
                     self._handle(batch, t_in)
                 except Exception as e:  # noqa: BLE001 - keep taking input; say why
@@ -335,6 +357,13 @@ class InputThread:
                     self._node.get_logger().error(
                         f'input handler failed: {type(e).__name__}: {e}',
                         throttle_duration_sec=5.0)
+                if self.batching:
+                    wait = self._batch_wait
+                    # the samples of the next wait fill at most a quarter of the queue
+                    wait = min(wait, 0.25 * self._depth / self.rate)
+                    rest = wait - (time.perf_counter() - t_in)
+                    if rest > 0.0:
+                        stop.wait(rest)
 
 
 def on_time_jump_back(node, threshold, callback):

@@ -137,7 +137,7 @@ class UkfNode(Node):
                               'QoS reliability of imu/data_raw: auto (best effort until every '
                               'publisher offers reliable, then reliable), best_effort '
                               '(REP-2003 sensor data) or reliable', read_only=True)
-        depth = declare(self, 'input_depth', 50, 'QoS depth of imu/data_raw (50 ms at 1 kHz)',
+        depth = declare(self, 'input_depth', 200, 'QoS depth of imu/data_raw (200 ms at 1 kHz)',
                         1, 10000, read_only=True)
         self.accel_scale = declare(self, 'accel_scale', 1.0, 'factor applied to the incoming '
                                    'linear_acceleration (9.80665 for a driver that '
@@ -155,6 +155,14 @@ class UkfNode(Node):
                                    'node fell behind), publish this many of them, evenly '
                                    'spaced, the newest included; all are filtered (0: publish '
                                    'all)', 0, 100000)
+        batch_wait = declare(self, 'input_batch_wait', 0.001,
+                             'while the input comes faster than input_batch_above_hz, the input '
+                             'thread wakes at most once per this many s and takes every sample '
+                             'waiting (less CPU per sample, up to this much more latency; 0: '
+                             'wake for every sample)', 0.0, 0.1, read_only=True)
+        batch_above = declare(self, 'input_batch_above_hz', 2000.0,
+                              'input rate above which input_batch_wait applies', 0.0, 1e6,
+                              read_only=True)
         self._depth = depth
         self._params = self._read_ukf_params()
         # start on the numpy reference (same numbers, no compilation); the compiled kernel
@@ -198,7 +206,9 @@ class UkfNode(Node):
         self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
                                         reliability, raw=True, hidden=threaded)
         self._input = (InputThread(self, self.sub, Imu, self._on_batch, 4 * depth,
-                                   name='ukf_input') if threaded else None)
+                                   name='ukf_input', batch_wait=batch_wait,
+                                   batch_above_hz=batch_above, depth=depth)
+                       if threaded else None)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._clock_jump = None   # set by the clock jump callback, handled before the next sample
         self._jump_handle = on_time_jump_back(self, self.jump_back, self._on_clock_jump)
@@ -208,7 +218,8 @@ class UkfNode(Node):
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
             'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'input_reliability',
-            'input_depth', 'diagnostics_period', 'publish_every', 'max_outputs_per_batch'])
+            'input_depth', 'input_batch_wait', 'input_batch_above_hz', 'diagnostics_period',
+            'publish_every', 'max_outputs_per_batch'])
         if self._input is not None:
             self._input.start()
         self.get_logger().info(
@@ -611,7 +622,17 @@ class UkfNode(Node):
             idx = idx.tolist()
         if not idx:
             return
-        covs = world_covariances(q, p_body, idx)
+        # a topic nobody subscribes to is not written (its messages would go nowhere:
+        # the outputs are volatile): asked once per batch, a subscriber that appears
+        # gets the outputs from the next wake-up on
+        to_imu = self.pub_imu.get_subscription_count() > 0
+        to_q = self.pub_q.get_subscription_count() > 0
+        if not (to_imu or to_q or self.pub_rpy is not None):
+            for _ in idx:
+                self.latency.add(time.perf_counter() - t_in)
+            self.published += len(idx)
+            return
+        covs = world_covariances(q, p_body, idx) if to_imu else None
         b0, b1, b2 = self.filter.b.tolist()[:3]
         make_q = self._out_q.make
         add_latency = self.latency.add
@@ -626,9 +647,11 @@ class UkfNode(Node):
             for j, k in enumerate(idx):
                 raw, start, sec, nsec, gx, gy, gz, acc = msgs[k if last is None
                                                               else int(last[k])]
-                pub_imu(imu_cdr_with(raw, start, qs[k], covs[j], (gx - b0, gy - b1, gz - b2),
-                                     acc))
-                pub_q(make_q(sec, nsec, qs[k]))
+                if to_imu:
+                    pub_imu(imu_cdr_with(raw, start, qs[k], covs[j],
+                                         (gx - b0, gy - b1, gz - b2), acc))
+                if to_q:
+                    pub_q(make_q(sec, nsec, qs[k]))
                 if self.pub_rpy is not None:
                     self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
                                                        self.world_frame,
@@ -656,10 +679,18 @@ class UkfNode(Node):
 
     # diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
+        # the figures are read under the lock the input thread filters under; the message
+        # is built and published after it is released, so no sample waits for that
         with self._lock:
-            self._publish_diagnostics_locked()
+            level, message, values = self._diagnostics_locked()
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [conv.diagnostic_status(f'{self.get_name()}: orientation filter',
+                                             self.get_fully_qualified_name(), level,
+                                             message, values)]
+        self.pub_diag.publish(arr)
 
-    def _publish_diagnostics_locked(self):
+    def _diagnostics_locked(self):
         rate = self.rate.rate()
         p50, p99, pmax = self.latency.percentiles()
         ld = self.load
@@ -704,6 +735,8 @@ class UkfNode(Node):
             'kernel': self.handover.describe() if self.filter.implementation == 'numpy' else
             'compiled',
             'batch_mean': f'{ld["batch_samples"] / max(ld["batches"], 1):.2f}',
+            'input_batching': ('on' if self._input is not None and self._input.batching
+                               else 'off'),
             'batch_max': ld['batch_max'],
             'samples.merged': ld['merged'],
             'outputs_thinned': ld['outputs_thinned'],
@@ -716,13 +749,8 @@ class UkfNode(Node):
             **{f'input_check.{k}': v for f in findings for k, v in f.values.items()},
             'input_check.findings': ', '.join(f.name for f in findings) or 'none',
         }
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [conv.diagnostic_status(f'{self.get_name()}: orientation filter',
-                                             self.get_fully_qualified_name(), level,
-                                             message, values)]
-        self.pub_diag.publish(arr)
         ld['batch_max_window'] = 0
+        return level, message, values
 
     def _log_findings(self, findings, period=10.0):
         """One warning per finding at most every ``period`` s."""
