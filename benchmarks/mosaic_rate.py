@@ -62,10 +62,11 @@ DRIVER = TRAJECTORY + r'''
 import sys, time, rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import QuaternionStamped
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from orientrack_ros.core import panorama as P
 fps, seconds, w, h = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-motion, turn = sys.argv[5], float(sys.argv[6])
+motion, turn, with_info = sys.argv[5], float(sys.argv[6]), sys.argv[7] == '1'
+
 QRATE = 200.0
 r = P.ViewRenderer(P.procedural_scene(seed=0), P.Camera.from_hfov(w, h, 60.0))
 frames = [r.render(q).tobytes() for q in traj(
@@ -76,6 +77,15 @@ rel = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 pq = node.create_publisher(QuaternionStamped, 'orientation',
                            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
 pc = node.create_publisher(Image, 'camera/image_raw', rel)
+# a camera driver's camera_info beside every image, same stamp (image_transport's
+# convention): the node counts frames lost before it against these stamps
+pi = node.create_publisher(CameraInfo, 'camera/camera_info', rel) if with_info else None
+info = CameraInfo(); info.header.frame_id = 'camera_optical'; info.width, info.height = w, h
+cam = P.Camera.from_hfov(w, h, 60.0)
+info.distortion_model = 'plumb_bob'; info.d = [0.0] * 5
+info.k = [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0]
+info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+info.p = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
 end = time.time() + 300     # a node limited to a fraction of a core starts slowly
 while (pq.get_subscription_count() < 1 or pc.get_subscription_count() < 1) and time.time() < end:
     time.sleep(0.05)
@@ -103,6 +113,9 @@ while nf < int(seconds * fps):
         img.header.stamp.sec = int(s); img.header.stamp.nanosec = int((s - int(s)) * 1e9)
         img.data = frames[nf % len(frames)]
         pc.publish(img)
+        if pi is not None:
+            info.header.stamp = img.header.stamp
+            pi.publish(info)
         nf += 1
 print(f'sent {nf} frames and {nq} orientations in {time.perf_counter() - t0:.1f} s', flush=True)
 time.sleep(2.0)
@@ -145,7 +158,8 @@ def run(a, w, h, policy, quota, out_png):
     rclpy.init()
     node = rclpy.create_node('mosaic_monitor')
     try:
-        driver = start_driver(DRIVER, (a.fps, a.seconds, w, h, a.motion, a.turn_seconds), env)
+        driver = start_driver(DRIVER, (a.fps, a.seconds, w, h, a.motion, a.turn_seconds,
+                                       0 if a.no_camera_info else 1), env)
         diags = collect_diagnostics(node)
         proc = psutil.Process(mosaic.pid)
         proc.cpu_percent(None)
@@ -204,6 +218,9 @@ def main():
                     help='cgroup CFS period (the node runs quota x period of every period)')
     ap.add_argument('--policies', default='near_duplicate',
                     help='shed_policy values to run, comma-separated (near_duplicate, oldest)')
+    ap.add_argument('--no-camera-info', action='store_true',
+                    help='the driver publishes no camera/camera_info (frames lost before the '
+                    'node are then inferred from the image stamps alone)')
     ap.add_argument('--motion', choices=('pan', 'rest_turn'), default='pan')
     ap.add_argument('--turn-seconds', type=float, default=0.5,
                     help='rest_turn: each 120 deg turn takes this long (2 s rests)')
