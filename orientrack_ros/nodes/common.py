@@ -283,7 +283,7 @@ class InputThread:
     1 kHz is most of a node's time. The node's timers and services stay in its
     executor; ``handle`` runs in this thread, so what it shares with them needs a lock.
 
-    While the input comes faster than ``batch_above_hz`` (measured over 0.1 s), the thread
+    While the input comes faster than ``batch_above_hz`` (measured over 0.5 s), the thread
     wakes at most once per ``batch_wait`` s: past a few kHz every wake-up (the wait set, the
     GIL, a numpy call per batch) costs more than the samples, and taking them a few at a
     time cuts the CPU per sample by a third (``benchmarks/node_rate.py --rate 5000``) for
@@ -298,7 +298,10 @@ class InputThread:
         self._handle, self._limit = handle, int(limit)
         self._batch_wait, self._batch_above = float(batch_wait), float(batch_above_hz)
         self._depth = int(limit if depth is None else depth)
-        self.rate = 0.0      #: input rate (messages/s) measured over the last 0.1 s
+        # half a second: a driver catching up after a stall (a burst of samples at 1 kHz)
+        # is not taken for fast input
+        self._window = RateWindow(span=0.5)
+        self.rate = 0.0      #: input rate (messages/s) over the last 0.5 s, at the last wake-up
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
@@ -322,7 +325,6 @@ class InputThread:
         ctx = self._node.context
         ws, ws_sub = None, None
         msg_type, limit, stop = self._type, self._limit, self._stop
-        t_rate, n_rate = time.perf_counter(), 0
         while not stop.is_set():
             sub = self._adaptive.sub     # replaced when the reliability switches
             batch = []
@@ -346,9 +348,8 @@ class InputThread:
                 time.sleep(0.01)   # a subscription being replaced: take the new one
                 continue
             if batch:
-                n_rate += len(batch)
-                if t_in - t_rate >= 0.1:
-                    self.rate, t_rate, n_rate = n_rate / (t_in - t_rate), t_in, 0
+                self._window.add(len(batch))
+                self.rate = self._window.rate()
                 try:
                     self._handle(batch, t_in)
                 except Exception as e:  # noqa: BLE001 - keep taking input; say why
@@ -358,9 +359,8 @@ class InputThread:
                         f'input handler failed: {type(e).__name__}: {e}',
                         throttle_duration_sec=5.0)
                 if self.batching:
-                    wait = self._batch_wait
                     # the samples of the next wait fill at most a quarter of the queue
-                    wait = min(wait, 0.25 * self._depth / self.rate)
+                    wait = min(self._batch_wait, 0.25 * self._depth / self.rate)
                     rest = wait - (time.perf_counter() - t_in)
                     if rest > 0.0:
                         stop.wait(rest)

@@ -622,17 +622,7 @@ class UkfNode(Node):
             idx = idx.tolist()
         if not idx:
             return
-        # a topic nobody subscribes to is not written (its messages would go nowhere:
-        # the outputs are volatile): asked once per batch, a subscriber that appears
-        # gets the outputs from the next wake-up on
-        to_imu = self.pub_imu.get_subscription_count() > 0
-        to_q = self.pub_q.get_subscription_count() > 0
-        if not (to_imu or to_q or self.pub_rpy is not None):
-            for _ in idx:
-                self.latency.add(time.perf_counter() - t_in)
-            self.published += len(idx)
-            return
-        covs = world_covariances(q, p_body, idx) if to_imu else None
+        covs = world_covariances(q, p_body, idx)
         b0, b1, b2 = self.filter.b.tolist()[:3]
         make_q = self._out_q.make
         add_latency = self.latency.add
@@ -647,11 +637,9 @@ class UkfNode(Node):
             for j, k in enumerate(idx):
                 raw, start, sec, nsec, gx, gy, gz, acc = msgs[k if last is None
                                                               else int(last[k])]
-                if to_imu:
-                    pub_imu(imu_cdr_with(raw, start, qs[k], covs[j],
-                                         (gx - b0, gy - b1, gz - b2), acc))
-                if to_q:
-                    pub_q(make_q(sec, nsec, qs[k]))
+                pub_imu(imu_cdr_with(raw, start, qs[k], covs[j], (gx - b0, gy - b1, gz - b2),
+                                     acc))
+                pub_q(make_q(sec, nsec, qs[k]))
                 if self.pub_rpy is not None:
                     self.pub_rpy.publish(conv.make_rpy(Time(sec=sec, nanosec=nsec),
                                                        self.world_frame,
