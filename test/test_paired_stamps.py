@@ -119,3 +119,26 @@ def test_no_image_at_all_counts_every_frame_camera_info_announced():
     c, lost = lossy(450, 0.0, 0.8, 4)
     assert lost == 450 and c.trusted
     assert abs(c.missing - lost) <= 0.02 * lost, c.missing
+
+
+def test_a_link_that_carries_one_image_in_two_hundred_counts_the_other_199():
+    """The multihost bad link, unpaced: one image of 200 got through, camera_info did."""
+    for got in ([120], [3, 150], [0, 40, 80, 199]):
+        c = PairedStamps()
+        for k in range(200):
+            c.info(k * 0.1, now=k * 0.1)
+            if k in got:
+                c.image(k * 0.1)
+        c.expire(now=1e9)       # the stream's end: its last frames waited long enough
+        assert c.trusted and c.missing == 200 - len(got), (got, c.missing)
+
+
+def test_a_handful_of_images_beside_camera_info_at_its_own_rate_is_not_counted_against():
+    c = PairedStamps()
+    for k in range(200):
+        t = 5.0 + k / 30
+        c.info(t + 0.0123, now=t)       # own stamps, 30 Hz
+        if k in (50, 150):
+            c.image(t)
+    c.expire(now=1e9)
+    assert not c.trusted and c.missing is None

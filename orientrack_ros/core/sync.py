@@ -330,9 +330,9 @@ class PairedStamps:
     Over a link that loses the companions too, the frames lost with their companion are
     inferred from the companion stream's own stamp gaps (a :class:`GapCounter`): they
     are the companions lost minus the images that arrived without theirs, and those
-    images count as paired for the trust rule. When no image has arrived at all, the
-    companions alone are the count once ``min_paired_infos`` of them were seen (nothing
-    can pair; the announced frames are all missing).
+    images count as paired for the trust rule. When fewer than five images arrived (none,
+    or a handful over a link that carries almost nothing), the count is trusted once
+    ``min_paired_infos`` companions were seen and each of those images paired.
     """
 
     def __init__(self, horizon=2.0, max_len=4096, min_paired=0.9, min_paired_infos=30):
@@ -363,12 +363,15 @@ class PairedStamps:
     @property
     def trusted(self):
         """True while nearly every image had a companion: the count means something."""
-        if self.images == 0:
-            return self.infos >= self.min_paired_infos
         # an image whose companion the companion stream's gaps say was lost is no sign
         # of a companion at another rate
         explained = self.paired + min(self._unpaired_images, self.info_gaps.missing)
-        return self.images >= 5 and explained >= self.min_paired * self.images
+        if self.images < 5:
+            # too few images to judge by share (none, or a handful over a link that
+            # carries almost nothing): every one of them must pair, and the companion
+            # stream must have shown itself
+            return self.infos >= self.min_paired_infos and explained >= self.images
+        return explained >= self.min_paired * self.images
 
     @property
     def lost_with_companion(self):
