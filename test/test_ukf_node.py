@@ -1,6 +1,7 @@
 """ukf_node in its own process, talked to over DDS on localhost."""
 
 import math
+import re
 import time
 
 import numpy as np
@@ -294,6 +295,53 @@ def test_input_rate_counts_the_last_window_only(monkeypatch):
     assert w.rate() == 0.0
     w.add(7)
     assert w.rate() == pytest.approx(3.5)
+
+
+def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
+    """'auto' input reliability: a reliable driver already streaming when the node sees it.
+
+    The node starts best effort and switches once it sees the publisher; the new
+    subscription overlaps the old one, so every sample is filtered once."""
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_depth:=1000'], log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
+             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', DEEP)}
+        # streaming from the moment the node's (best-effort) subscription matches: the
+        # switch comes while samples flow
+        assert peer.wait_for_subscriber(g['pub'], 60), node.output()
+        d = imu_samples(SynthConfig(duration=5.0, imu_rate=500.0, seed=6))
+        t = d['t'] + 2000.0
+        start = time.monotonic()
+        for k in range(len(t)):
+            g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+            rest = start + (k + 1) / 500.0 - time.monotonic()
+            if rest > 0:
+                time.sleep(rest)
+        assert node.wait_for_output('old subscription destroyed', 20), node.output()
+        # samples sent before the node's reader had matched our writer never reach it
+        # (no node can know of them); from its first sample on, nothing may be lost:
+        # its first output follows the samples it initialised from
+        n_init = int(re.search(r'initialised from (\d+) samples', node.output()).group(1))
+        assert peer.wait_for(lambda: g['q'], 10)
+        first = int(np.searchsorted(t, stamp_of(g['q'][0]) - 1e-7)) - n_init
+        assert 0 <= first < 0.2 * len(t), (first, node.output())
+        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t) - first), 20), \
+            (diag(g), len(t) - first, node.output())
+        assert diag(g)['missing_input_samples'] == '0', diag(g)
+        assert diag(g)['input_reliability'] == 'reliable', diag(g)
+        assert diag(g)['reliability_switches'] == '1', diag(g)
+        assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
+        expected = int(diag(g)['published'])
+        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+        stamps = np.array([stamp_of(m) for m in g['q']])
+        assert np.all(np.diff(stamps) > 0)                  # once each, in order
+        assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
+    finally:
+        peer.close()
+        assert node.stop() == 0, node.output()
 
 
 def test_fast_input_is_taken_in_batches_and_every_sample_still_published(tmp_path):

@@ -4,9 +4,11 @@ Drop counting with throttled logs, latency statistics, the ``main()`` shape.
 """
 
 import collections
+import contextlib
 import math
 import os
 import signal
+import struct
 import sys
 import time
 
@@ -202,6 +204,43 @@ def steady_timer(node, period, callback):
     return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
+def stamp_key(msg):
+    """Return a message's header stamp in integer nanoseconds (a message or its CDR)."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        sec, nsec = struct.unpack_from('<iI' if msg[1] == 1 else '>iI', msg, 4)
+    else:
+        sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
+    return sec * 1_000_000_000 + nsec
+
+
+class _Overlap:
+    """The duplicates two subscriptions to one topic deliver while both are live.
+
+    Each stamp is passed on from whichever subscription brings it first; the copy from
+    the other is dropped (a stamp seen twice on the same subscription is the publisher's,
+    passed on for the node to judge). Bounded memory; thread-safe.
+    """
+
+    def __init__(self, max_len=20000):
+        import threading
+        self._seen = collections.OrderedDict()
+        self._max = int(max_len)
+        self._lock = threading.Lock()
+        self.duplicates = 0      #: copies dropped
+
+    def first(self, source, key):
+        """Tell whether ``key`` is new (False: the second copy, from the other source)."""
+        with self._lock:
+            was = self._seen.pop(key, None)
+            if was is not None and was != source:
+                self.duplicates += 1
+                return False
+            self._seen[key] = source
+            while len(self._seen) > self._max:
+                self._seen.popitem(last=False)
+            return True
+
+
 class AdaptiveSubscription:
     """A subscription whose reliability follows the publishers ('auto') or is fixed.
 
@@ -209,17 +248,23 @@ class AdaptiveSubscription:
     switches to reliable once every publisher on the topic offers reliable: large
     messages (images) and kHz streams then stop being lost in transport. If a
     best-effort publisher joins, it switches back. 'reliable' and 'best_effort' fix it.
+
+    A switch loses nothing: the new subscription is created beside the old one, both
+    deliver until the new one has matched every publisher and ``overlap`` s more have
+    passed, and the copies a message then arrives in are passed on once (by header
+    stamp, :class:`_Overlap`); then the old one is destroyed, and one check period later
+    (its last copies' twins taken) the de-duplication ends.
     """
 
     MODES = ('auto', 'reliable', 'best_effort')
 
     def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25,
-                 raw=False, hidden=False):
+                 raw=False, hidden=False, overlap=1.0, max_overlap=10.0):
         """Subscribe; ``hidden``: keep the subscription out of the executors.
 
         A hidden subscription is the node's (its graph entry, QoS events), but no executor
         waits on it or calls ``callback``: the node takes its messages itself, e.g. with
-        :class:`InputThread`. Destroy it with :meth:`destroy`.
+        :class:`InputThread` (which takes from :attr:`subs`). Destroy it with :meth:`destroy`.
         """
         from . import qos
         if mode not in self.MODES:
@@ -227,16 +272,30 @@ class AdaptiveSubscription:
         self._node, self._type, self._topic, self._cb = node, msg_type, topic, callback
         self._depth, self.mode, self._raw, self.hidden = depth, mode, raw, hidden
         self._qos = qos
+        self._overlap_s, self._max_overlap_s = float(overlap), float(max_overlap)
         self.current = 'best_effort' if mode == 'auto' else mode
-        self.sub = self._create(self.current)
+        self.overlap = None     #: the de-duplication while two subscriptions are live
+        self._old = None        # the subscription being replaced
+        self._switch_t = self._matched_t = None
+        self.duplicates = 0     #: copies dropped over every switch so far
+        self.switches = 0       #: reliability switches so far
+        self.sub = self._create(self.current, 0)
+        #: the live subscriptions, the old one (while a switch overlaps) first
+        self.subs = (self.sub,)
         self.topic_name = self.sub.topic_name
         if mode == 'auto':
             self._timer = steady_timer(node, period, self._check)
 
-    def _create(self, reliability):
-        sub = self._node.create_subscription(self._type, self._topic, self._cb,
+    def _create(self, reliability, source):
+        def deduplicated(msg, _cb=self._cb, _source=source):
+            ov = self.overlap
+            if ov is None or ov.first(_source, stamp_key(msg)):
+                _cb(msg)
+        cb = self._cb if self.hidden else deduplicated
+        sub = self._node.create_subscription(self._type, self._topic, cb,
                                              self._qos.sensor_input(reliability, self._depth),
                                              raw=self._raw)
+        sub.orientrack_source = source   # which copy of a message it brings (_Overlap)
         if self.hidden:   # before any executor sees it (they look when they next wait)
             self._node._subscriptions.remove(sub)
         return sub
@@ -247,10 +306,12 @@ class AdaptiveSubscription:
         self._node.destroy_subscription(sub)
 
     def destroy(self):
-        """Destroy the subscription (a reader still inside its handle finishes first)."""
+        """Destroy the subscription(s) (a reader still inside its handle finishes first)."""
         if self.mode == 'auto':
             self._node.destroy_timer(self._timer)
-        self._destroy(self.sub)
+        for sub in self.subs:
+            self._destroy(sub)
+        self.subs = ()
 
     def describe(self):
         """Describe the current QoS for logs."""
@@ -260,17 +321,44 @@ class AdaptiveSubscription:
     def _check(self):
         from rclpy.qos import ReliabilityPolicy
         infos = self._node.get_publishers_info_by_topic(self.topic_name)
+        if self._switch_t is not None:
+            self._finish_switch(len(infos))
+            return
         if not infos:
             return
         want = ('reliable' if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
                                   for i in infos) else 'best_effort')
         if want != self.current:
-            self._destroy(self.sub)
-            self.current = want
-            self.sub = self._create(want)
+            self.switches += 1
+            self.overlap = _Overlap(max_len=max(20000, 8 * self._depth))
+            self._old, self.current = self.sub, want
+            self.sub = self._create(want, self.switches)
+            self._switch_t, self._matched_t = time.monotonic(), None
+            self.subs = (self._old, self.sub)
             self._node.get_logger().info(
                 f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
-                f'subscription now {self.describe()}')
+                f'subscription now {self.describe()} (the old one delivers until this one '
+                'has matched every publisher)')
+
+    def _finish_switch(self, publishers):
+        now = time.monotonic()
+        if self._old is None:
+            # the old subscription is gone; its last copies had their twins on the new
+            # one taken by now: stop de-duplicating
+            dup, self.overlap, self._switch_t = self.overlap.duplicates, None, None
+            self.duplicates += dup
+            return
+        if self._matched_t is None and self.sub.get_publisher_count() >= publishers:
+            self._matched_t = now
+        if ((self._matched_t is None or now - self._matched_t < self._overlap_s)
+                and now - self._switch_t < self._max_overlap_s):
+            return
+        old, self._old = self._old, None
+        self.subs = (self.sub,)
+        self._destroy(old)
+        self._node.get_logger().info(
+            f'{self.topic_name}: old subscription destroyed after {now - self._switch_t:.2f} s '
+            f'of overlap ({self.overlap.duplicates} messages that came on both passed on once)')
 
 
 class InputThread:
@@ -320,33 +408,62 @@ class InputThread:
         if self._thread.is_alive():
             self._thread.join(timeout)
 
+    def _merge(self, batch, spans):
+        """One copy of each message of a switch's two subscriptions, in stamp order.
+
+        ``spans``: (subscription, end index in ``batch``) in the order they were taken.
+        """
+        ov = self._adaptive.overlap
+        keep, begin = [], 0
+        for sub, end in spans:
+            if ov is None:    # the switch finished meanwhile: only the newest one counts
+                if sub is self._adaptive.sub:
+                    keep.extend((stamp_key(m), m) for m in batch[begin:end])
+            else:
+                src = sub.orientrack_source
+                keep.extend((k, m) for k, m in ((stamp_key(m), m) for m in batch[begin:end])
+                            if ov.first(src, k))
+            begin = end
+        keep.sort(key=lambda km: km[0])
+        return [m for _, m in keep]
+
     def _run(self):
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         ctx = self._node.context
-        ws, ws_sub = None, None
+        ws, ws_subs = None, None
         msg_type, limit, stop = self._type, self._limit, self._stop
         while not stop.is_set():
-            sub = self._adaptive.sub     # replaced when the reliability switches
+            subs = self._adaptive.subs     # two while the reliability switches
             batch = []
             try:
-                with ctx.handle, sub.handle:
-                    if ws_sub is not sub:
-                        ws, ws_sub = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, ctx.handle), sub
+                with contextlib.ExitStack() as held:
+                    held.enter_context(ctx.handle)
+                    for sub in subs:
+                        held.enter_context(sub.handle)
+                    if ws_subs is not subs:
+                        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, ctx.handle)
+                        ws_subs = subs
                     ws.clear_entities()
-                    ws.add_subscription(sub.handle)
+                    for sub in subs:
+                        ws.add_subscription(sub.handle)
                     ws.wait(100_000_000)
                     t_in = time.perf_counter()
-                    take = sub.handle.take_message
-                    while len(batch) < limit:
-                        got = take(msg_type, True)
-                        if got is None:
-                            break
-                        batch.append(got[0])
+                    spans = []
+                    for sub in subs:
+                        take = sub.handle.take_message
+                        while len(batch) < limit:
+                            got = take(msg_type, True)
+                            if got is None:
+                                break
+                            batch.append(got[0])
+                        spans.append((sub, len(batch)))
             except Exception:  # noqa: BLE001 - the subscription or context is gone
                 if not ctx.ok() or stop.is_set():
                     return
                 time.sleep(0.01)   # a subscription being replaced: take the new one
                 continue
+            if batch and (len(subs) > 1 or self._adaptive.overlap is not None):
+                batch = self._merge(batch, spans)
             if batch:
                 self._window.add(len(batch))
                 self.rate = self._window.rate()

@@ -333,6 +333,9 @@ class UkfNode(Node):
         """Executor callback (no input thread): take this message and every one queued."""
         t_in = time.perf_counter()
         batch = [msg]
+        if self.sub.overlap is not None:   # a reliability switch: one message at a time,
+            self._on_batch(batch, t_in)    # each de-duplicated by the callback
+            return
         sub = self.sub.sub
         with sub.handle:
             take = sub.handle.take_message
@@ -726,6 +729,10 @@ class UkfNode(Node):
             'input_batching': ('on' if self._input is not None and self._input.batching
                                else 'off'),
             'batch_max': ld['batch_max'],
+            'input_reliability': self.sub.current,
+            'reliability_switches': self.sub.switches,
+            'switch_duplicates': self.sub.duplicates + (
+                self.sub.overlap.duplicates if self.sub.overlap is not None else 0),
             'samples.merged': ld['merged'],
             'outputs_thinned': ld['outputs_thinned'],
             'gyro_bias_rad_s': np.round(self.filter.b, 6).tolist(),
