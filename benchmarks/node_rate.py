@@ -39,6 +39,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu
 from orientrack_ros.io.synth import SynthConfig, imu_samples
 rate, seconds, stamps, save = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+depth = int(sys.argv[5])
 # synth goes up to 2 kHz: faster rates interpolate its samples in time, so that gyro and
 # accelerometer describe the same motion at every rate (reusing 2 kHz samples at 5 kHz
 # stamps would run the motion 2.5 times faster than the gyro says: a wrong-units stream)
@@ -53,7 +54,7 @@ if rate > 2000.0:
 nd = d['gyro'].shape[0]
 rclpy.init()
 node = rclpy.create_node('rate_publisher')
-pub = node.create_publisher(Imu, 'imu/data_raw', 10)
+pub = node.create_publisher(Imu, 'imu/data_raw', depth)   # reliable, keep last
 end = time.time() + 30
 while pub.get_subscription_count() < 1 and time.time() < end:
     time.sleep(0.05)
@@ -228,7 +229,8 @@ def run(args, quota):
         sched0, wall0 = thread_waits(node_p.pid), time.monotonic()
         pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
                                   str(args.seconds), args.stamps,
-                                  args.save_sent_stamps or ''], stdout=subprocess.PIPE,
+                                  args.save_sent_stamps or '', str(args.publisher_depth)],
+                                 stdout=subprocess.PIPE,
                                  text=True)
         overload = 0    # /diagnostics reports saying WARN "input faster than ..."
         seen = None
@@ -306,6 +308,10 @@ def main():
                     help='run ukf_node with input_reliability:=best_effort')
     ap.add_argument('--stamps', choices=('publish', 'grid'), default='publish',
                     help='driver stamps at publish time (default) or on an exact grid')
+    ap.add_argument('--publisher-depth', type=int, default=10,
+                    help="history depth of the publisher's (reliable) writer: a sample not "
+                    'yet acknowledged when this many newer ones were written is lost (10, '
+                    'the common driver default, is 2 ms at 5 kHz)')
     ap.add_argument('--cpu-quota', type=float, default=None,
                     help='run the node limited to this fraction of one core (cgroup v1, root)')
     ap.add_argument('--cpu-period-ms', type=float, default=10.0,
