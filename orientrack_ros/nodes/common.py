@@ -4,7 +4,6 @@ Drop counting with throttled logs, latency statistics, the ``main()`` shape.
 """
 
 import collections
-import contextlib
 import math
 import os
 import signal
@@ -427,36 +426,43 @@ class InputThread:
         keep.sort(key=lambda km: km[0])
         return [m for _, m in keep]
 
+    def _take(self, ws, ws_subs, subs):
+        """Wait (at most 0.1 s) on ``subs``; take what is queued (their handles are held)."""
+        if ws_subs is not subs:
+            from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+            ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self._node.context.handle)
+            ws_subs = subs
+        ws.clear_entities()
+        for sub in subs:
+            ws.add_subscription(sub.handle)
+        ws.wait(100_000_000)
+        t_in = time.perf_counter()
+        msg_type, limit = self._type, self._limit
+        batch, spans = [], []
+        for sub in subs:
+            take = sub.handle.take_message
+            while len(batch) < limit:
+                got = take(msg_type, True)
+                if got is None:
+                    break
+                batch.append(got[0])
+            spans.append((sub, len(batch)))
+        return ws, ws_subs, batch, spans, t_in
+
     def _run(self):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         ctx = self._node.context
         ws, ws_subs = None, None
-        msg_type, limit, stop = self._type, self._limit, self._stop
+        stop = self._stop
         while not stop.is_set():
             subs = self._adaptive.subs     # two while the reliability switches
-            batch = []
             try:
-                with contextlib.ExitStack() as held:
-                    held.enter_context(ctx.handle)
-                    for sub in subs:
-                        held.enter_context(sub.handle)
-                    if ws_subs is not subs:
-                        ws = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, ctx.handle)
-                        ws_subs = subs
-                    ws.clear_entities()
-                    for sub in subs:
-                        ws.add_subscription(sub.handle)
-                    ws.wait(100_000_000)
-                    t_in = time.perf_counter()
-                    spans = []
-                    for sub in subs:
-                        take = sub.handle.take_message
-                        while len(batch) < limit:
-                            got = take(msg_type, True)
-                            if got is None:
-                                break
-                            batch.append(got[0])
-                        spans.append((sub, len(batch)))
+                # plain with-statements (an ExitStack cost ~5 % of the thread at 1 kHz)
+                if len(subs) == 1:
+                    with ctx.handle, subs[0].handle:
+                        ws, ws_subs, batch, spans, t_in = self._take(ws, ws_subs, subs)
+                else:
+                    with ctx.handle, subs[0].handle, subs[1].handle:
+                        ws, ws_subs, batch, spans, t_in = self._take(ws, ws_subs, subs)
             except Exception:  # noqa: BLE001 - the subscription or context is gone
                 if not ctx.ok() or stop.is_set():
                     return
