@@ -276,7 +276,7 @@ class AdaptiveSubscription:
         self.overlap = None     #: the de-duplication while two subscriptions are live
         self._old = None        # the subscription being replaced
         self._switch_t = self._matched_t = None
-        self.duplicates = 0     #: copies dropped over every switch so far
+        self._duplicates = 0    # copies dropped by the switches already finished
         self.switches = 0       #: reliability switches so far
         self.sub = self._create(self.current, 0)
         #: the live subscriptions, the old one (while a switch overlaps) first
@@ -285,12 +285,19 @@ class AdaptiveSubscription:
         if mode == 'auto':
             self._timer = steady_timer(node, period, self._check)
 
+    @property
+    def duplicates(self):
+        """Copies dropped over every switch so far (the one under way included)."""
+        ov = self.overlap
+        return self._duplicates + (ov.duplicates if ov is not None else 0)
+
     def _create(self, reliability, source):
         def deduplicated(msg, _cb=self._cb, _source=source):
             ov = self.overlap
             if ov is None or ov.first(_source, stamp_key(msg)):
                 _cb(msg)
-        cb = self._cb if self.hidden else deduplicated
+        # only 'auto' ever has two subscriptions; a hidden one's taker de-duplicates itself
+        cb = deduplicated if self.mode == 'auto' and not self.hidden else self._cb
         sub = self._node.create_subscription(self._type, self._topic, cb,
                                              self._qos.sensor_input(reliability, self._depth),
                                              raw=self._raw)
@@ -344,8 +351,8 @@ class AdaptiveSubscription:
         if self._old is None:
             # the old subscription is gone; its last copies had their twins on the new
             # one taken by now: stop de-duplicating
-            dup, self.overlap, self._switch_t = self.overlap.duplicates, None, None
-            self.duplicates += dup
+            self._duplicates += self.overlap.duplicates
+            self.overlap = self._switch_t = None
             return
         if self._matched_t is None and self.sub.get_publisher_count() >= publishers:
             self._matched_t = now

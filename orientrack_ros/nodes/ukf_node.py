@@ -731,8 +731,7 @@ class UkfNode(Node):
             'batch_max': ld['batch_max'],
             'input_reliability': self.sub.current,
             'reliability_switches': self.sub.switches,
-            'switch_duplicates': self.sub.duplicates + (
-                self.sub.overlap.duplicates if self.sub.overlap is not None else 0),
+            'switch_duplicates': self.sub.duplicates,
             'samples.merged': ld['merged'],
             'outputs_thinned': ld['outputs_thinned'],
             'gyro_bias_rad_s': np.round(self.filter.b, 6).tolist(),
