@@ -40,6 +40,7 @@ from sensor_msgs.msg import Imu
 from orientrack_ros.io.synth import SynthConfig, imu_samples
 rate, seconds, stamps, save = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
 depth = int(sys.argv[5])
+spin = float(sys.argv[6])   # s before each send spent busy-waiting (0: sleep only)
 # synth goes up to 2 kHz: faster rates interpolate its samples in time, so that gyro and
 # accelerometer describe the same motion at every rate (reusing 2 kHz samples at 5 kHz
 # stamps would run the motion 2.5 times faster than the gyro says: a wrong-units stream)
@@ -77,8 +78,11 @@ for k in range(n):
         now = time.perf_counter()
         if now >= target:
             break
-        if target - now > 0.00015:   # sleep when it can (the rest: a short busy wait)
-            time.sleep(target - now - 0.0001)
+        if not spin:    # sleep until the send time (late by the timer slack, caught up)
+            time.sleep(target - now)
+            continue
+        if target - now > spin + 0.00005:   # sleep when it can (the rest: a busy wait)
+            time.sleep(target - now - spin)
     # 'publish': the driver stamps at publish time (jitter, late samples catching up);
     # 'grid': exact multiples of the period (a hardware-timed sensor)
     ts = time.time() if stamps == 'publish' else t0w + k / rate
@@ -229,7 +233,8 @@ def run(args, quota):
         sched0, wall0 = thread_waits(node_p.pid), time.monotonic()
         pub_p = subprocess.Popen([sys.executable, '-c', PUBLISHER, str(args.rate),
                                   str(args.seconds), args.stamps,
-                                  args.save_sent_stamps or '', str(args.publisher_depth)],
+                                  args.save_sent_stamps or '', str(args.publisher_depth),
+                                  str(args.driver_spin)],
                                  stdout=subprocess.PIPE,
                                  text=True)
         overload = 0    # /diagnostics reports saying WARN "input faster than ..."
@@ -308,6 +313,11 @@ def main():
                     help='run ukf_node with input_reliability:=best_effort')
     ap.add_argument('--stamps', choices=('publish', 'grid'), default='publish',
                     help='driver stamps at publish time (default) or on an exact grid')
+    ap.add_argument('--driver-spin', type=float, default=0.0,
+                    help='s the driver busy-waits before each send for an exact send time '
+                    '(0, default: it sleeps until then, late by the timer slack and '
+                    'catching up, as a driver woken by its sensor; 1e-4 was the default '
+                    'before session 10 and costs the driver about half a core at 5 kHz)')
     ap.add_argument('--publisher-depth', type=int, default=10,
                     help="history depth of the publisher's (reliable) writer: a sample not "
                     'yet acknowledged when this many newer ones were written is lost (10, '

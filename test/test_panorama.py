@@ -390,3 +390,19 @@ def test_gap_counter_keeps_its_period_while_a_starved_driver_falls_behind(seed):
     keep = runs_lost(rng, st.size, 400, 100, 100, st.size - 20000)
     real = int((~keep).sum())
     assert abs(count_gaps(st[keep]) - real) <= 0.02 * real
+
+
+def test_gap_counter_finds_the_period_of_a_driver_that_sleeps_and_catches_up():
+    # stamps a ukf_node received in benchmarks/node_rate.py --rate 5000 (session 10): the
+    # driver stamps at publish time and sleeps between sends, so it wakes late by the
+    # timer slack, is descheduled for up to 88 ms and catches up 5-10 us a sample; no
+    # step is typically one period. 1100 of the first 50 526 samples were lost (the
+    # node's reader queue overflowed). The floor fits had slid to a period 0.9 % short
+    # and confirmed it, counting 43 % too many lost (1572)
+    trace = np.load(os.path.join(os.path.dirname(__file__), 'data',
+                                 'stamps_5khz_sleeping_driver.npz'))
+    ns = int(trace['first_ns']) + np.concatenate(
+        [[0], np.cumsum(trace['steps_ns'].astype(np.int64))])
+    stamps = (ns // 1_000_000_000).astype(float) + (ns % 1_000_000_000) * 1e-9  # as the node
+    real = int(trace['lost'])
+    assert abs(count_gaps(stamps) - real) <= 0.02 * real

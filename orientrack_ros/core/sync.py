@@ -109,6 +109,8 @@ class GapCounter:
         self.block = 5 * self.hold
         self.delay = 3 * self.block   #: samples after a loss until it is confirmed
         self._steps = collections.deque(maxlen=int(window))
+        # the last SPAN_WINDOW relative stamps, for :meth:`_span_period`
+        self._stamps = collections.deque(maxlen=self.SPAN_WINDOW + self.SPAN)
         self._fits = collections.deque(maxlen=16)   # periods measured between floor samples
         self._n = 0
         self.period = None     #: s, current estimate of the source period
@@ -188,6 +190,7 @@ class GapCounter:
                 self._floors.append(self._cur[1:])
                 self._prev, self._cur, self._in_block = self._cur, None, 0
         self._steps.append(float(dt))
+        self._stamps.append(self._t)
         self._n += 1
         if ((p is None and self._n >= 5) or self._n % 256 == 0
                 or (self._n < 1024 and self._n % 32 == 0)):
@@ -197,6 +200,31 @@ class GapCounter:
                     and max(self._estimates) < 1.01 * min(self._estimates)):
                 self._stable = True
         return confirmed
+
+    SPAN = 32             #: samples per span in :meth:`_span_period`
+    SPAN_WINDOW = 2048    #: spans (the most recent) it looks at
+    SPAN_AGREE = 1e-3     #: the floor fits may differ from the span period by this much
+
+    def _span_period(self, p):
+        """The period from the spans of ``SPAN`` steps near ``SPAN * p`` (or None).
+
+        A span of 32 steps that lost no sample and starts and ends on schedule is 32
+        periods long, to 1/32 of the stamp jitter; a lost sample makes it 3 % longer,
+        one that ends late or in a catch-up is off by its lateness (mostly over 1 %). The median of the
+        spans within 3 %, then 1 %, of ``p``: independent of the loss counts, unlike
+        the floor fits (which confirm whatever period they started from).
+        """
+        m = self.SPAN
+        ts = np.fromiter(self._stamps, float)
+        if ts.size < 4 * m:
+            return None
+        r = (ts[m:] - ts[:-m]) / m
+        for tol in (0.03, 0.01):
+            near = r[np.abs(r / p - 1.0) < tol]
+            if near.size < 0.05 * r.size:
+                return None
+            p = float(np.median(near))
+        return p
 
     LONGER_AFTER = 10.0   #: s of stamps a settled period must be too short to grow
     _longer_since = None   # stamp (relative) of the first estimate longer than it
@@ -303,6 +331,14 @@ class GapCounter:
             # the fits measure spans in units of the current period, so they confirm
             # whatever period they started from: checked against the steps themselves
             if abs(fit / p - 1) < 0.05:
+                # ... and against the spans: with stamps taken at publish time by a driver
+                # that sleeps and catches up (no step is typically one period), the fits
+                # of a period 0.8 % short counted 28 % too many lost (node_rate, 5 kHz)
+                span = self._span_period(fit)
+                if span is not None and abs(span / fit - 1) > self.SPAN_AGREE:
+                    self._fits.clear()
+                    self.period = span
+                    return
                 self.period = fit
                 return
             self._fits.clear()
