@@ -210,9 +210,9 @@ class GapCounter:
 
         A span of 32 steps that lost no sample and starts and ends on schedule is 32
         periods long, to 1/32 of the stamp jitter; a lost sample makes it 3 % longer,
-        one that ends late or in a catch-up is off by its lateness (mostly over 1 %). The median of the
-        spans within 3 %, then 1 %, of ``p``: independent of the loss counts, unlike
-        the floor fits (which confirm whatever period they started from).
+        one that ends late or in a catch-up is off by its lateness (mostly over 1 %).
+        The median of the spans within 3 %, then 1 %, of ``p``: independent of the loss
+        counts, unlike the floor fits (which confirm whatever period they started from).
         """
         m = self.SPAN
         ts = np.fromiter(self._stamps, float)
