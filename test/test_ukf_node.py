@@ -344,6 +344,46 @@ def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
         assert node.stop() == 0, node.output()
 
 
+def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_path):
+    """input_queue_time: a queue of 20 samples is 40 ms at 500 Hz; the node re-creates
+    its subscription to hold 0.2 s (100 samples) while the stream flows, overlapping
+    the old one, so every sample is still filtered once, in order."""
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable',
+                                    '-p', 'input_depth:=20'], log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
+             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', DEEP)}
+        assert peer.wait_for_subscriber(g['pub'], 60), node.output()
+        assert peer.wait_for(lambda: g['diag'], 30), node.output()
+        d = imu_samples(SynthConfig(duration=6.0, imu_rate=500.0, seed=8))
+        t = d['t'] + 3000.0
+        start = time.monotonic()
+        for k in range(len(t)):
+            g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+            rest = start + (k + 1) / 500.0 - time.monotonic()
+            if rest > 0:
+                time.sleep(rest)
+        assert node.wait_for_output('old subscription destroyed', 20), node.output()
+        assert 'a queue of' in node.output(), node.output()
+        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t)), 20), \
+            (diag(g), len(t), node.output())
+        assert int(diag(g)['input_queue_depth']) >= 90, diag(g)
+        assert int(diag(g)['input_queue_resizes']) >= 1, diag(g)
+        assert diag(g)['missing_input_samples'] == '0', diag(g)
+        assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
+        expected = int(diag(g)['published'])
+        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+        stamps = np.array([stamp_of(m) for m in g['q']])
+        assert np.all(np.diff(stamps) > 0)                  # once each, in order
+        assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
+    finally:
+        peer.close()
+        assert node.stop() == 0, node.output()
+
+
 def test_fast_input_is_taken_in_batches_and_every_sample_still_published(tmp_path):
     """Above input_batch_above_hz the node wakes once per input_batch_wait, loses nothing."""
     node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',

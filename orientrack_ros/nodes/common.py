@@ -72,8 +72,23 @@ class RateWindow:
 
     def add(self, n):
         """Record n samples received now."""
-        self._events.append((time.perf_counter(), n))
+        now = time.perf_counter()
+        if self.since is None:
+            self.since = now
+        self._events.append((now, n))
         self._total += n
+
+    since = None   #: perf_counter() of the first sample
+
+    def measured(self, min_seconds=0.5):
+        """The rate over the part of the window samples have come for (rate() counts
+        the whole span from the start on), or None before ``min_seconds`` of them."""
+        if self.since is None:
+            return None
+        covered = min(self.span, time.perf_counter() - self.since)
+        if covered < min_seconds:
+            return None
+        return self.rate() * self.span / covered
 
     def rate(self):
         """Return the samples per second over the window."""
@@ -253,12 +268,18 @@ class AdaptiveSubscription:
     passed, and the copies a message then arrives in are passed on once (by header
     stamp, :class:`_Overlap`); then the old one is destroyed, and one check period later
     (its last copies' twins taken) the de-duplication ends.
+
+    With ``depth_for`` (a callable: the queue depth the input now needs, e.g. its rate
+    times the seconds the queue should hold) the subscription is re-created the same
+    way, deeper, whenever that exceeds its depth by a quarter (any mode; never
+    shallower, at most ``max_depth``).
     """
 
     MODES = ('auto', 'reliable', 'best_effort')
 
     def __init__(self, node, msg_type, topic, callback, depth, mode='auto', period=0.25,
-                 raw=False, hidden=False, overlap=1.0, max_overlap=10.0):
+                 raw=False, hidden=False, overlap=1.0, max_overlap=10.0, depth_for=None,
+                 max_depth=10000):
         """Subscribe; ``hidden``: keep the subscription out of the executors.
 
         A hidden subscription is the node's (its graph entry, QoS events), but no executor
@@ -272,6 +293,10 @@ class AdaptiveSubscription:
         self._depth, self.mode, self._raw, self.hidden = depth, mode, raw, hidden
         self._qos = qos
         self._overlap_s, self._max_overlap_s = float(overlap), float(max_overlap)
+        self._depth_for, self._max_depth = depth_for, max(int(max_depth), int(depth))
+        # whether two subscriptions can ever be live (a switch or a resize)
+        self._switching = mode == 'auto' or depth_for is not None
+        self.resizes = 0        #: re-creations for a deeper queue so far
         self.current = 'best_effort' if mode == 'auto' else mode
         self.overlap = None     #: the de-duplication while two subscriptions are live
         self._old = None        # the subscription being replaced
@@ -282,8 +307,13 @@ class AdaptiveSubscription:
         #: the live subscriptions, the old one (while a switch overlaps) first
         self.subs = (self.sub,)
         self.topic_name = self.sub.topic_name
-        if mode == 'auto':
+        if self._switching:
             self._timer = steady_timer(node, period, self._check)
+
+    @property
+    def depth(self):
+        """The queue depth of the newest subscription."""
+        return self._depth
 
     @property
     def duplicates(self):
@@ -296,8 +326,9 @@ class AdaptiveSubscription:
             ov = self.overlap
             if ov is None or ov.first(_source, stamp_key(msg)):
                 _cb(msg)
-        # only 'auto' ever has two subscriptions; a hidden one's taker de-duplicates itself
-        cb = deduplicated if self.mode == 'auto' and not self.hidden else self._cb
+        # only a switching one ever has two subscriptions; a hidden one's taker
+        # de-duplicates itself
+        cb = deduplicated if self._switching and not self.hidden else self._cb
         sub = self._node.create_subscription(self._type, self._topic, cb,
                                              self._qos.sensor_input(reliability, self._depth),
                                              raw=self._raw)
@@ -313,7 +344,7 @@ class AdaptiveSubscription:
 
     def destroy(self):
         """Destroy the subscription(s) (a reader still inside its handle finishes first)."""
-        if self.mode == 'auto':
+        if self._switching:
             self._node.destroy_timer(self._timer)
         for sub in self.subs:
             self._destroy(sub)
@@ -330,21 +361,30 @@ class AdaptiveSubscription:
         if self._switch_t is not None:
             self._finish_switch(len(infos))
             return
-        if not infos:
+        want, why = self.current, None
+        if self.mode == 'auto' and infos:
+            want = ('reliable' if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+                                      for i in infos) else 'best_effort')
+            if want != self.current:
+                self.switches += 1
+                why = f'publishers offer {want.replace("_", " ")}'
+        depth = self._depth
+        if self._depth_for is not None:
+            need = min(self._max_depth, int(math.ceil(self._depth_for())))
+            if need > 1.25 * depth:
+                depth = need
+                self.resizes += 1
+                why = ((why + '; ') if why else '') + f'a queue of {need} holds the input now'
+        if why is None:
             return
-        want = ('reliable' if all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE
-                                  for i in infos) else 'best_effort')
-        if want != self.current:
-            self.switches += 1
-            self.overlap = _Overlap(max_len=max(20000, 8 * self._depth))
-            self._old, self.current = self.sub, want
-            self.sub = self._create(want, self.switches)
-            self._switch_t, self._matched_t = time.monotonic(), None
-            self.subs = (self._old, self.sub)
-            self._node.get_logger().info(
-                f'{self.topic_name}: publishers offer {want.replace("_", " ")}; '
-                f'subscription now {self.describe()} (the old one delivers until this one '
-                'has matched every publisher)')
+        self.overlap = _Overlap(max_len=max(20000, 8 * depth))
+        self._old, self.current, self._depth = self.sub, want, depth
+        self.sub = self._create(want, self.switches + self.resizes)
+        self._switch_t, self._matched_t = time.monotonic(), None
+        self.subs = (self._old, self.sub)
+        self._node.get_logger().info(
+            f'{self.topic_name}: {why}; subscription now {self.describe()} (the old one '
+            'delivers until this one has matched every publisher)')
 
     def _finish_switch(self, publishers):
         now = time.monotonic()
@@ -444,7 +484,8 @@ class InputThread:
             ws.add_subscription(sub.handle)
         ws.wait(100_000_000)
         t_in = time.perf_counter()
-        msg_type, limit = self._type, self._limit
+        # the queue can have been made deeper (AdaptiveSubscription's depth_for)
+        msg_type, limit = self._type, max(self._limit, 4 * self._adaptive.depth)
         batch, spans = [], []
         for sub in subs:
             take = sub.handle.take_message
@@ -490,7 +531,8 @@ class InputThread:
                         throttle_duration_sec=5.0)
                 if self.batching:
                     # the samples of the next wait fill at most a quarter of the queue
-                    wait = min(self._batch_wait, 0.25 * self._depth / self.rate)
+                    depth = max(self._depth, self._adaptive.depth)
+                    wait = min(self._batch_wait, 0.25 * depth / self.rate)
                     rest = wait - (time.perf_counter() - t_in)
                     if rest > 0.0:
                         stop.wait(rest)

@@ -139,6 +139,11 @@ class UkfNode(Node):
                               '(REP-2003 sensor data) or reliable', read_only=True)
         depth = declare(self, 'input_depth', 200, 'QoS depth of imu/data_raw (200 ms at 1 kHz)',
                         1, 10000, read_only=True)
+        self._queue_time = declare(
+            self, 'input_queue_time', 0.2, 'the imu/data_raw queue holds at least this many '
+            's of input at its measured rate: faster input re-creates the subscription '
+            'deeper (losslessly, up to 10000; 0: input_depth only)', 0.0, 10.0,
+            read_only=True)
         self.accel_scale = declare(self, 'accel_scale', 1.0, 'factor applied to the incoming '
                                    'linear_acceleration (9.80665 for a driver that '
                                    'publishes g)', 1e-6, 1e6)
@@ -204,7 +209,9 @@ class UkfNode(Node):
         # executor calls _on_imu instead
         threaded = os.environ.get('ORIENTRACK_UKF_INPUT_THREAD', '1') != '0'
         self.sub = AdaptiveSubscription(self, Imu, 'imu/data_raw', self._on_imu, depth,
-                                        reliability, raw=True, hidden=threaded)
+                                        reliability, raw=True, hidden=threaded,
+                                        depth_for=(self._queue_needed if self._queue_time > 0
+                                                   else None))
         self._input = (InputThread(self, self.sub, Imu, self._on_batch, 4 * depth,
                                    name='ukf_input', batch_wait=batch_wait,
                                    batch_above_hz=batch_above, depth=depth)
@@ -218,7 +225,8 @@ class UkfNode(Node):
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
             'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'input_reliability',
-            'input_depth', 'input_batch_wait', 'input_batch_above_hz', 'diagnostics_period',
+            'input_depth', 'input_queue_time', 'input_batch_wait', 'input_batch_above_hz',
+            'diagnostics_period',
             'publish_every', 'max_outputs_per_batch'])
         if self._input is not None:
             self._input.start()
@@ -229,6 +237,12 @@ class UkfNode(Node):
                if self.filter.implementation == 'numba' else
                f'filtering with the numpy reference while the compiled kernel is prepared '
                f'in the background ({cache_dir_note()})'))
+
+    def _queue_needed(self):
+        """Queue depth that holds ``input_queue_time`` s at the input rate of the last 2 s."""
+        with self._lock:
+            rate = self.rate.measured()
+        return 0.0 if rate is None else self._queue_time * rate
 
     def _check_handover_timer(self):
         with self._lock:
@@ -339,7 +353,7 @@ class UkfNode(Node):
         sub = self.sub.sub
         with sub.handle:
             take = sub.handle.take_message
-            limit = 4 * self._depth
+            limit = 4 * self.sub.depth
             while len(batch) < limit:
                 got = take(Imu, True)
                 if got is None:
@@ -361,7 +375,7 @@ class UkfNode(Node):
         ld['batch_samples'] += n
         ld['batch_max'] = max(ld['batch_max'], n)
         ld['batch_max_window'] = max(ld['batch_max_window'], n)
-        if n >= self._depth:   # the reader queue was full: the node fell behind
+        if n >= self.sub.depth:   # the reader queue was full: the node fell behind
             self._overload_seen += 1
         try:
             self._handle_batch(batch, t_in)
@@ -731,6 +745,8 @@ class UkfNode(Node):
             'batch_max': ld['batch_max'],
             'input_reliability': self.sub.current,
             'reliability_switches': self.sub.switches,
+            'input_queue_depth': self.sub.depth,
+            'input_queue_resizes': self.sub.resizes,
             'switch_duplicates': self.sub.duplicates,
             'samples.merged': ld['merged'],
             'outputs_thinned': ld['outputs_thinned'],
