@@ -48,6 +48,8 @@ ukf_node:
     input_batch_wait: 0.001
     # QoS depth of imu/data_raw (200 ms at 1 kHz) [1, 10000] (read-only)
     input_depth: 200
+    # the imu/data_raw queue holds at least this many s of input at its measured rate: faster input re-creates the subscription deeper (losslessly, up to 10000; 0: input_depth only) [0.0, 10.0] (read-only)
+    input_queue_time: 0.2
     # QoS reliability of imu/data_raw: auto (best effort until every publisher offers reliable, then reliable), best_effort (REP-2003 sensor data) or reliable (read-only)
     input_reliability: 'auto'
     # |a| above this (m/s^2) is absurd: dropped [1.0, 10000.0]

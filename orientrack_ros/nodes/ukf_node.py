@@ -576,12 +576,13 @@ class UkfNode(Node):
             now = time.monotonic()
             # throttled here: rclpy's own throttle inspects the caller's frame on every
             # call, which under overload (losses every few ms) costs more than the filter
-            if now - self._lost_logged_at >= 5.0:
+            if now - self._lost_logged_at >= 5.0 and self._lost_unlogged:
                 self._lost_logged_at = now
-                self.get_logger().warning(
-                    f'{self._lost_unlogged} input sample(s) missing (stamp gaps at period '
-                    f'{self.gaps.period * 1e3:.2f} ms, not caught up); {self.gaps.missing} '
-                    f'so far')
+                n = self._lost_unlogged
+                what = (f'{n} input sample(s) missing (stamp gaps at period '
+                        f'{self.gaps.period * 1e3:.2f} ms, not caught up)' if n > 0 else
+                        f'{-n} sample(s) counted missing were late, not lost: given back')
+                self.get_logger().warning(f'{what}; {self.gaps.missing} missing so far')
                 self._lost_unlogged = 0
 
     def _count_flags(self, flags):
