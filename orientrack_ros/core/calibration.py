@@ -277,3 +277,424 @@ def fit_calibration(sets, model='scale', base=None):
                             'accel_offset': tuple(float(x) for x in o),
                             'time_offset': float(np.median(offs))})
     return out
+
+
+# --------------------------------------------------------------------------------------
+# Gyro correction of SI data against motion capture (a per-device calibration)
+
+
+@dataclass
+class GyroCorrection:
+    """Scale and misalignment correction of a gyro already in SI units: ``K @ omega``.
+
+    ``matrix`` is ``K`` (symmetric: scale on the diagonal, non-orthogonality off it), in
+    the gyro's own frame; the identity (the default) changes nothing. The other fields
+    record how it was fitted (:func:`fit_gyro_correction`) and are not applied.
+    """
+
+    matrix: list = field(default_factory=_eye)          #: K, 3x3
+    frame_rotation: list = field(default_factory=_eye)  #: gyro frame -> ground-truth body
+    time_offsets: list = field(default_factory=list)    #: s, GT stamp minus IMU stamp, each
+    fitted_on: list = field(default_factory=list)       #: names of the recordings
+    window: float = 0.0                                 #: s, increment window of the fit
+    bias: str = ''                                      #: how the fit treated the bias
+    components: str = ''                                #: increment components fitted
+    residual_deg: float = 0.0                           #: RMS window residual of the fit
+
+    @classmethod
+    def identity(cls):
+        """Return the correction that changes nothing."""
+        return cls()
+
+    @property
+    def K(self):
+        """``matrix`` as a (3, 3) array."""
+        return np.asarray(self.matrix, dtype=float)
+
+    def is_identity(self):
+        """Tell whether ``apply`` returns its input unchanged."""
+        return bool(np.array_equal(self.K, np.eye(3)))
+
+    def apply(self, gyro):
+        """Corrected rates ``(K @ omega_k)_k`` of gyro (N, 3) or (3,), rad/s.
+
+        The bias is not touched (the filters estimate it): ``K`` only rescales it.
+
+        :raises OrientrackError: gyro is not (N, 3) or (3,), or not finite.
+        """
+        g = np.asarray(gyro, dtype=float)
+        if g.shape[-1:] != (3,) or g.ndim > 2:
+            raise OrientrackError(f'gyro must have shape (N, 3) or (3,), got {g.shape!r}')
+        if not np.all(np.isfinite(g)):
+            raise OrientrackError('gyro contains NaN or inf')
+        if self.is_identity():
+            return g.copy()
+        return g @ self.K.T
+
+    def describe(self):
+        """One line: scale (K diagonal - 1) in %, off-diagonal and frame rotation in deg."""
+        m = self.K - np.eye(3)
+        off = m - np.diag(np.diag(m))
+        rot = np.degrees(np.linalg.norm(quat.to_rotvec(quat.from_matrix(
+            np.asarray(self.frame_rotation, dtype=float)))))
+        return ('scale ' + ', '.join(f'{100 * x:+.3f}' for x in np.diag(m)) + ' %, '
+                f'non-orthogonality {np.degrees(np.linalg.norm(off) / np.sqrt(2)):.3f} deg, '
+                f'frame rotation {rot:.2f} deg')
+
+    def to_json(self, path):
+        """Write to a JSON file."""
+        with open(path, 'w') as f:
+            json.dump(asdict(self), f, indent=2)
+
+    @classmethod
+    def from_json(cls, path):
+        """Read a JSON file written by :meth:`to_json`.
+
+        :raises OrientrackError: the file is not a gyro correction (or K is not 3x3 and
+            finite).
+        """
+        try:
+            with open(path) as f:
+                d = json.load(f)
+            out = cls(**d)
+        except (OSError, ValueError, TypeError) as e:
+            raise OrientrackError(f'cannot read gyro correction {str(path)!r}: {e}') from None
+        k = np.asarray(out.matrix, dtype=float) if isinstance(out.matrix, list) else None
+        if k is None or k.shape != (3, 3) or not np.all(np.isfinite(k)):
+            raise OrientrackError(f'{str(path)!r}: matrix must be a finite 3x3 list')
+        return out
+
+
+def _as_gyro_recording(r, i):
+    """(name, t, gyro, t_gt, q_gt) of one recording given as a tuple or a Recording."""
+    if isinstance(r, (tuple, list)):
+        if len(r) not in (4, 5):
+            raise OrientrackError(f'recording {i}: expected (t, gyro, t_gt, q_gt[, name]), '
+                                  f'got {len(r)} items')
+        t, gyro, t_gt, q_gt = r[:4]
+        name = str(r[4]) if len(r) == 5 else f'recording {i}'
+    else:
+        try:
+            t, gyro, t_gt, q_gt = r.t, r.gyro, r.gt_t, r.gt_q
+        except AttributeError:
+            raise OrientrackError(f'recording {i}: expected a (t, gyro, t_gt, q_gt) tuple or '
+                                  f'a Recording, got {type(r).__name__}') from None
+        name = getattr(r, 'name', '') or f'recording {i}'
+        if t_gt is None or q_gt is None:
+            raise OrientrackError(f'{name!r} has no ground truth')
+    t = np.asarray(t, dtype=float)
+    gyro = np.asarray(gyro, dtype=float)
+    t_gt = np.asarray(t_gt, dtype=float)
+    q_gt = np.asarray(q_gt, dtype=float)
+    if t.ndim != 1 or gyro.shape != (t.shape[0], 3):
+        raise OrientrackError(f'{name!r}: t must be (N,) and gyro (N, 3), got {t.shape!r} and '
+                              f'{gyro.shape!r}')
+    if t_gt.ndim != 1 or q_gt.shape != (t_gt.shape[0], 4):
+        raise OrientrackError(f'{name!r}: t_gt must be (M,) and q_gt (M, 4), got '
+                              f'{t_gt.shape!r} and {q_gt.shape!r}')
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(gyro)) and np.all(np.isfinite(t_gt))):
+        raise OrientrackError(f'{name!r}: t, gyro and t_gt must be finite')
+    if t.shape[0] < 2 or np.any(np.diff(t) <= 0) or np.any(np.diff(t_gt) <= 0):
+        raise OrientrackError(f'{name!r}: stamps must be strictly increasing (N >= 2)')
+    return name, t, gyro, t_gt, q_gt
+
+
+def rest_bias(t, gyro, duration=1.0, max_std=0.01):
+    """Gyro bias (3,) rad/s: the mean over the first ``duration`` s, or None.
+
+    None when fewer than 10 samples fall in it or a gyro axis varies by more than
+    ``max_std`` rad/s there (the start is not at rest).
+    """
+    sel = t - t[0] <= duration
+    if sel.sum() < 10 or np.any(gyro[sel].std(axis=0) > max_std):
+        return None
+    return gyro[sel].mean(axis=0)
+
+
+def _increment_rows(t, gyro, t_gt, q_gt, window, time_offset, bias):
+    """Build the linear equations of the world-frame orientation increments of a recording.
+
+    For each window ``w`` of ``window`` s (non-overlapping) with ground truth throughout:
+    ``sum_k R_k A (g_k - b) dt_k = sum_k log(R_{k+1} R_k^T)`` to first order in the
+    error (the left side by the trapezoid rule), where ``R_k`` is the ground-truth
+    body-to-world rotation at the IMU stamp plus ``time_offset``, ``A`` the gyro-to-body
+    matrix (the unknown) and ``b`` the bias. The left side is what integrating the
+    corrected gyro adds to the orientation in the world frame; the error it leaves there
+    is what a filter turns into heading drift (the vertical part) or corrects by the
+    accelerometer (the horizontal part). Exact to first order: the world-frame error
+    ``e`` of an integrated orientation grows as ``de/dt = R(t) (omega_measured - omega)``.
+
+    :returns: ``(X (W, 3, 9), B (W, 3, 3), Y (W, 3))``: ``X @ vec(A)`` (column-major) the
+        gyro part, ``B`` the multiplier of a bias term ``A b`` (for fitting it), ``Y`` the
+        ground-truth increment; rad.
+    """
+    q = interpolate_quat(t_gt, q_gt, t + time_offset)
+    ok = np.all(np.isfinite(q), axis=1)
+    q = np.where(ok[:, None], q, [0.0, 0.0, 0.0, 1.0])
+    q = quat.normalize(q)
+    step_ok = ok[:-1] & ok[1:]
+    q0, q1 = q[:-1], q[1:]
+    dt = np.diff(t)
+    inc_world = quat.to_rotvec(quat.multiply(q1, quat.conjugate(q0)))   # (N-1, 3)
+    # a ground-truth step over 10 deg (over 1700 deg/s at 300 Hz) is a glitch
+    step_ok &= np.linalg.norm(inc_world, axis=1) < np.radians(10.0)
+    # trapezoid over each step: sample k is the rate at t_k, paired with R at t_k
+    R = quat.to_matrix(q)                                               # (N, 3, 3)
+    g = gyro - (bias if bias is not None else 0.0)
+    half = 0.5 * dt[:, None, None]
+    Xk = half * (_kron_rows(R[:-1], g[:-1]) + _kron_rows(R[1:], g[1:]))
+    Bk = -half * (R[:-1] + R[1:])
+    # non-overlapping windows (idx is non-decreasing); a window counts only if whole
+    idx = np.floor((t[:-1] - t[0]) / window).astype(np.int64)
+    nwin = int(idx[-1]) + 1
+    starts = np.searchsorted(idx, np.arange(nwin))
+    present = np.bincount(idx, minlength=nwin) > 0
+    bad = np.bincount(idx, weights=(~step_ok).astype(float), minlength=nwin) > 0
+    span = np.bincount(idx, weights=dt, minlength=nwin)
+    keep = present & ~bad & (span >= 0.9 * window)
+    starts = starts[present]
+    keep = keep[present]
+
+    def wsum(a):
+        return np.add.reduceat(a, starts, axis=0)[keep]
+    return wsum(Xk), wsum(Bk), wsum(inc_world)
+
+
+def _time_offset(t, gyro, t_gt, q_gt):
+    """Ground-truth stamp minus IMU stamp (s), to 0.05 ms.
+
+    :func:`estimate_time_offset` in 2 ms steps over +-0.1 s, then in 0.05 ms steps over
+    +-2 ms around the best.
+    """
+    coarse = estimate_time_offset(t, gyro, t_gt, q_gt, max_offset=0.1, step=0.002)
+    return coarse + estimate_time_offset(t + coarse, gyro, t_gt, q_gt, max_offset=0.002,
+                                         step=0.00005)
+
+
+def _kron_rows(R, u):
+    """(N, 3, 9) rows ``kron(u_k^T, R_k)``: ``X_k @ vec(A) = R_k A u_k`` (column-major)."""
+    return np.concatenate([R * u[:, j, None, None] for j in range(3)], axis=2)
+
+
+def _polar(A):
+    """(P, S) with A = P @ S, P a rotation and S symmetric."""
+    u, s, vt = np.linalg.svd(A)
+    P = u @ vt
+    if np.linalg.det(P) < 0:
+        raise OrientrackError('the fitted gyro matrix mirrors an axis: the ground truth and '
+                              'the gyro do not describe the same motion')
+    return P, P.T @ A
+
+
+def _check_options(window, bias, components):
+    if bias not in ('rest', 'fit'):
+        raise OrientrackError(f"bias must be 'rest' or 'fit', got {bias!r}")
+    if components not in ('all', 'vertical'):
+        raise OrientrackError(f"components must be 'all' or 'vertical', got {components!r}")
+    if not 0.05 <= float(window) <= 600.0:
+        raise OrientrackError(f'window must be in [0.05, 600] s, got {window!r}')
+
+
+#: the fit rules :meth:`GyroFitSet.select` chooses from by default (window s, components)
+FIT_RULES = tuple({'window': w, 'components': c}
+                  for w in (1.0, 2.0, 5.0, 10.0) for c in ('all', 'vertical'))
+
+
+class GyroFitSet:
+    """Recordings with ground truth, prepared once for gyro-correction fits.
+
+    Holds what every fit needs (time offset, bias, windowed increments) so that the
+    fits of a cross-validation do not recompute it. :func:`fit_gyro_correction` and
+    :func:`heading_drift` are the one-shot forms.
+
+    :param recordings: one or more recordings, each a tuple ``(t, gyro, t_gt, q_gt)``
+        (optionally a fifth item, its name) or a :class:`~orientrack_ros.io.datasets.
+        Recording` with ground truth: stamps (N,) s, gyro (N, 3) rad/s, ground-truth
+        stamps (M,) s and body-to-world quaternions (M, 4) x, y, z, w (NaN where missing).
+    :param bias: ``'rest'``: each recording's gyro mean over its first ``rest_duration``
+        s (the recording's bias is fitted instead when it does not start at rest, i.e.
+        an axis varies by more than ``rest_std`` rad/s there); ``'fit'``: fitted for
+        every recording (constant per recording; confounded with the scale when a
+        recording turns mostly one way).
+    :param time_offset: s, ground-truth stamp minus IMU stamp: one for all, one per
+        recording, or None to estimate it per recording (:func:`estimate_time_offset` on
+        the speed with the rest bias removed, to 0.05 ms).
+    :raises OrientrackError: no recordings, bad shapes or stamps, an unknown ``bias``.
+    """
+
+    def __init__(self, recordings, bias='rest', time_offset=None, rest_duration=1.0,
+                 rest_std=0.01):
+        _check_options(1.0, bias, 'all')
+        if isinstance(recordings, tuple) and len(recordings) in (4, 5) and np.ndim(
+                recordings[0]) == 1:
+            recordings = [recordings]
+        recordings = list(recordings)
+        if not recordings:
+            raise OrientrackError('recordings must not be empty')
+        n = len(recordings)
+        if time_offset is None or np.ndim(time_offset) == 0:
+            offsets = [time_offset] * n
+        else:
+            offsets = list(time_offset)
+            if len(offsets) != n:
+                raise OrientrackError(f'time_offset has {len(offsets)} values for {n} '
+                                      'recordings')
+        self.bias_mode, self.rest_duration = bias, rest_duration
+        self.data, self.names, self.offsets, self.biases = [], [], [], []
+        for i, (r, off) in enumerate(zip(recordings, offsets)):
+            name, t, gyro, t_gt, q_gt = _as_gyro_recording(r, i)
+            b = rest_bias(t, gyro, rest_duration, rest_std) if bias == 'rest' else None
+            if off is None:   # the speed with the bias removed, where known
+                off = _time_offset(t, gyro - (0.0 if b is None else b), t_gt, q_gt)
+            self.data.append((t, gyro, t_gt, q_gt))
+            self.names.append(name)
+            self.offsets.append(float(off))
+            self.biases.append(b)
+        self._rows = {}
+
+    def __len__(self):
+        """Return the number of recordings."""
+        return len(self.data)
+
+    def rows(self, i, window):
+        """(X, B, Y) of :func:`_increment_rows` for recording i (cached)."""
+        key = (i, float(window))
+        if key not in self._rows:
+            t, gyro, t_gt, q_gt = self.data[i]
+            self._rows[key] = _increment_rows(t, gyro, t_gt, q_gt, float(window),
+                                              self.offsets[i], self.biases[i])
+        return self._rows[key]
+
+    def fit(self, indices=None, window=2.0, components='all', min_rotation_deg=90.0,
+            robust=True):
+        """Fit on the recordings ``indices`` (default all); see :func:`fit_gyro_correction`."""
+        _check_options(window, self.bias_mode, components)
+        indices = list(range(len(self)) if indices is None else indices)
+        if not indices:
+            raise OrientrackError('no recording to fit on')
+        fitted = [i for i in indices if self.biases[i] is None]
+        ncol = 9 + 3 * len(fitted)
+        rows, rhs = [], []
+        for i in indices:
+            X, B, Y = self.rows(i, window)
+            D = np.zeros((X.shape[0], 3, ncol))
+            D[:, :, :9] = X
+            if i in fitted:
+                j = 9 + 3 * fitted.index(i)
+                D[:, :, j:j + 3] = B
+            rows.append(D)
+            rhs.append(Y)
+        D, Y = np.concatenate(rows), np.concatenate(rhs)
+        nw = D.shape[0]
+        if nw < 10:
+            raise OrientrackError(f'only {nw} windows of {window:g} s with ground truth '
+                                  'throughout: need at least 10')
+        if components == 'vertical':
+            D, Y = D[:, 2:3], Y[:, 2:3]
+        s = np.linalg.svd(D[:, :, :9].reshape(-1, 9), compute_uv=False)
+        if np.degrees(s[-1]) < min_rotation_deg:
+            raise OrientrackError(
+                f'too little rotation to fit a gyro correction: the least-excited direction '
+                f'has {np.degrees(s[-1]):.0f} deg over {nw} windows, need '
+                f'{min_rotation_deg:g} (rotate about every axis, in both senses)')
+        keep = np.ones(D.shape[0], dtype=bool)
+        for it in range(3 if robust else 1):
+            sol = np.linalg.lstsq(D[keep].reshape(-1, ncol), Y[keep].ravel(), rcond=None)[0]
+            res = np.linalg.norm(Y - D @ sol, axis=1)
+            if it < 2 and robust:
+                keep = res <= 5.0 * np.median(res[keep])
+        A = sol[:9].reshape(3, 3, order='F')
+        P, K = _polar(A)
+        K = 0.5 * (K + K.T)
+        how = ('rest mean of the first %g s' % self.rest_duration if self.bias_mode == 'rest'
+               else 'fitted')
+        if self.bias_mode == 'rest' and fitted:
+            how += ' (fitted for %s: no rest)' % ', '.join(self.names[i] for i in fitted)
+        return GyroCorrection(matrix=K.tolist(), frame_rotation=P.tolist(),
+                              time_offsets=[self.offsets[i] for i in indices],
+                              fitted_on=[self.names[i] for i in indices],
+                              window=float(window), bias=how, components=components,
+                              residual_deg=float(np.degrees(np.sqrt(np.mean(res[keep] ** 2)))))
+
+    def drift(self, correction, i, window=2.0):
+        """Return the heading drift, deg RMS, that the correction leaves on recording i.
+
+        See :func:`heading_drift`.
+        """
+        X, B, Y = self.rows(i, window)
+        A = np.asarray(correction.frame_rotation, dtype=float) @ correction.K
+        r = Y - X @ A.ravel(order='F')
+        if self.biases[i] is None:   # no rest: the bias that best explains the residual
+            d = np.linalg.lstsq(B.reshape(-1, 3), r.ravel(), rcond=None)[0]
+            r = r - B @ d
+        z = np.cumsum(r[:, 2])
+        return float(np.degrees(np.sqrt(np.mean((z - z.mean()) ** 2))))
+
+    def select(self, indices=None, rules=FIT_RULES, score_window=2.0):
+        """Choose a fit rule by leave-one-recording-out over ``indices`` (default all).
+
+        Each rule (a dict of :meth:`fit` keywords) is fitted on all but one recording
+        and scored by the heading drift it leaves on that one (:meth:`drift`, windows
+        of ``score_window`` s); the rule with the lowest mean wins.
+
+        :returns: ``(rule, {index of rule: [held-out drift per recording]})``.
+        :raises OrientrackError: fewer than 3 recordings.
+        """
+        indices = list(range(len(self)) if indices is None else indices)
+        if len(indices) < 3:
+            raise OrientrackError('choosing a fit rule by leave-one-out needs at least 3 '
+                                  f'recordings, got {len(indices)}')
+        scores = {}
+        for k, rule in enumerate(rules):
+            scores[k] = [self.drift(self.fit([j for j in indices if j != i], **rule), i,
+                                    score_window) for i in indices]
+        best = min(scores, key=lambda k: float(np.mean(scores[k])))
+        return dict(rules[best]), scores
+
+
+def fit_gyro_correction(recordings, window=2.0, bias='rest', components='all',
+                        time_offset=None, rest_duration=1.0, rest_std=0.01,
+                        min_rotation_deg=90.0, robust=True):
+    """Fit a gyro scale and misalignment correction against motion capture (SI data).
+
+    The fit compares orientation *increments* over non-overlapping windows of
+    ``window`` s: what the gyro, bias removed, adds to the orientation in the world frame
+    against the ground truth's own increments (:func:`_increment_rows`). That is linear
+    in the gyro-to-body matrix ``A = P @ K`` (``P`` the constant rotation between the
+    gyro and the motion-capture body, ``K`` symmetric, the correction). Windows weight
+    the slow rotation that drives heading drift; vibration and oscillation average out
+    in them instead of dominating a rate fit. All windows of all recordings enter one
+    least-squares fit, so a recording counts by its rotation. ``robust`` drops windows
+    whose residual exceeds five times the median (twice, refitting).
+
+    :param recordings: see :class:`GyroFitSet` (also ``bias``, ``time_offset``,
+        ``rest_duration``, ``rest_std``).
+    :param window: s, increment window.
+    :param components: ``'all'``: the three world-frame components of each increment;
+        ``'vertical'``: only the one about world z, the one that becomes heading error
+        (a 6-D filter corrects the other two by the accelerometer).
+    :param min_rotation_deg: the least-excited direction of the fit must have at least
+        this much rotation (root-sum-square over windows), or the fit is refused.
+    :returns: :class:`GyroCorrection`.
+    :raises OrientrackError: no recordings, bad shapes, an unknown option, a window out
+        of range, too little usable ground truth or too little rotation.
+    """
+    _check_options(window, bias, components)
+    fs = GyroFitSet(recordings, bias=bias, time_offset=time_offset,
+                    rest_duration=rest_duration, rest_std=rest_std)
+    return fs.fit(window=window, components=components, min_rotation_deg=min_rotation_deg,
+                  robust=robust)
+
+
+def heading_drift(correction, recording, window=2.0, time_offset=None):
+    """Heading drift (deg RMS) that integrating a corrected gyro leaves on a recording.
+
+    The world-vertical parts of the windowed increment errors of
+    :func:`fit_gyro_correction` with ``A = frame_rotation @ matrix``, summed over the
+    recording (the part a 6-D filter cannot correct), RMS about its mean (the heading
+    offset is free). The bias is the rest mean of the start (fitted on this recording
+    when there is no rest). A quick score of a correction on a recording it was not
+    fitted on, without running a filter; ``GyroCorrection(frame_rotation=c.
+    frame_rotation)`` gives the uncorrected drift.
+    """
+    return GyroFitSet([recording], time_offset=time_offset).drift(correction, 0, window)
