@@ -40,7 +40,17 @@ def cmd_evaluate(args):
     from .evaluation import evaluate, read_streams, score_mosaic
     if args.smooth and args.estimate:
         raise OrientrackError('--smooth runs the smoother here: it cannot score --estimate')
+    corr = None
+    if args.gyro_correction:
+        from .core.calibration import GyroCorrection
+        if args.estimate:
+            raise OrientrackError('--gyro-correction corrects the gyro the filter runs on '
+                                  'here: it cannot score --estimate')
+        corr = GyroCorrection.from_json(args.gyro_correction)
+        args.run = True
     s = read_streams(args.bag, progress=_progress_fn('evaluate'))
+    if corr is not None and s.gyro is not None:
+        s.gyro = corr.apply(s.gyro)
     if s.gt_t is None:
         raise OrientrackError(f'{args.bag!r} has no /ground_truth/orientation')
     est_t, est_q, source = s.est_t, s.est_q, f'{s.est_topic} recorded in the bag'
@@ -57,6 +67,8 @@ def cmd_evaluate(args):
         est_t = s.imu_t
         source = ('the UKF and RTS smoother run here on /imu/data_raw' if args.smooth
                   else 'the UKF run here on /imu/data_raw')
+        if corr is not None:
+            source += f', gyro corrected by {os.path.basename(args.gyro_correction)}'
         label = 'orientrack UKF + RTS smoother' if args.smooth else label
         keep = est_t - est_t[0] >= 1.0    # as the node: the init window is not output
         est_t, est_q = est_t[keep], est_q[keep]
@@ -134,6 +146,83 @@ def cmd_calibrate(args):
             print(f'| {os.path.basename(p)} | {e.total:.2f} | {e.inclination:.2f} | '
                   f'{e.heading:.2f} |')
         print(f'| mean | {np.mean(tot):.2f} | | |')
+    return 0
+
+
+def _gyro_recordings(paths, progress=None):
+    """Read BROAD .mat files or bags with /imu/data_raw and /ground_truth/orientation.
+
+    :returns: [(name, t, gyro, accel, t_gt, q_gt, mask, body_alignment)].
+    """
+    from .evaluation import read_streams
+    from .io.datasets import load_broad
+    out = []
+    for p in _progress(paths, 'reading'):
+        name = os.path.basename(os.path.normpath(p))
+        if os.path.isfile(p) and p.endswith('.mat'):
+            r = load_broad(p)
+            out.append((name, r.t, r.gyro, r.accel, r.gt_t, r.gt_q, r.mask, True))
+            continue
+        s = read_streams(p, progress=progress)
+        if s.imu_t is None or s.gt_t is None:
+            raise OrientrackError(f'{p!r} needs /imu/data_raw and /ground_truth/orientation')
+        out.append((name, s.imu_t, s.gyro, s.accel, s.gt_t, s.gt_q, None, None))
+    return out
+
+
+def cmd_calibrate_gyro(args):
+    """Fit a gyro scale/misalignment correction of SI data against ground truth."""
+    from .core import estimate_orientation
+    from .core.calibration import FIT_RULES, GyroCorrection, GyroFitSet, interpolate_quat
+    from .core.metrics import orientation_errors
+    recs = _gyro_recordings(args.recordings, _progress_fn('calibrate-gyro'))
+    fs = GyroFitSet([(r[1], r[2], r[4], r[5], r[0]) for r in recs], bias=args.bias,
+                    rest_duration=args.rest_duration)
+    n = len(fs)
+    rule = {'window': args.window, 'components': args.components}
+    if args.select:
+        rule, scores = fs.select()
+        print('fit rule chosen by leave-one-recording-out (heading drift of the integrated '
+              'gyro, deg RMS, mean over held-out recordings):')
+        for k, r in enumerate(FIT_RULES):
+            mark = ' <-' if r == rule else ''
+            print(f'  window {r["window"]:g} s, {r["components"]}: '
+                  f'{np.mean(scores[k]):.2f}{mark}')
+    c = fs.fit(**rule, min_rotation_deg=args.min_rotation)
+    c.to_json(args.output)
+    print(f'gyro correction fitted on {n} recording(s) (window {rule["window"]:g} s, '
+          f'{rule["components"]} components, bias: {c.bias}): {c.describe()}; time offsets '
+          + ', '.join(f'{1000 * o:.1f}' for o in c.time_offsets) + f' ms -> {args.output}')
+    print('K = ' + np.array2string(c.K, precision=5, suppress_small=False))
+    if not args.loo:
+        return 0
+    if n < 2:
+        raise OrientrackError('--loo needs at least 2 recordings')
+    print('\nleave-one-out: each recording filtered (orientrack UKF'
+          + (' + RTS smoother' if args.smooth else '') + ') with the gyro as recorded and '
+          'with the correction fitted on the other recordings'
+          + (' (rule chosen again on those)' if args.select else '') + '; RMS deg total / '
+          'inclination / heading:\n')
+    print('| recording | raw | corrected | K diagonal - 1 (%) |')
+    print('|---|---|---|---|')
+    raw_all, cor_all = [], []
+    for i, (name, t, gyro, accel, t_gt, q_gt, mask, body) in enumerate(recs):
+        others = [j for j in range(n) if j != i]
+        r = fs.select(others)[0] if args.select else rule
+        ci = fs.fit(others, **r, min_rotation_deg=args.min_rotation)
+        gt = q_gt if np.array_equal(t_gt, t) else interpolate_quat(t_gt, q_gt, t)
+        body = args.body_alignment if body is None else body
+        rows = []
+        for corr in (GyroCorrection.identity(), ci):
+            q = estimate_orientation(t, corr.apply(gyro), accel, smooth=args.smooth)
+            rows.append(orientation_errors(q, gt, body_alignment=body, mask=mask).row())
+        raw_all.append(rows[0])
+        cor_all.append(rows[1])
+        scale = ', '.join(f'{100 * (x - 1):+.2f}' for x in np.diag(ci.K))
+        print(f'| {name} | ' + ' | '.join('%.2f / %.2f / %.2f' % x for x in rows)
+              + f' | {scale} |')
+    print('| mean | ' + ' | '.join('%.2f / %.2f / %.2f' % tuple(np.mean(x, axis=0))
+                                   for x in (raw_all, cor_all)) + ' | |')
     return 0
 
 
@@ -244,6 +333,9 @@ def build_parser():
                     'backward RTS smoother (implies --run)')
     ev.add_argument('--body-alignment', action='store_true',
                     help='also remove a constant IMU-to-body rotation (BROAD)')
+    ev.add_argument('--gyro-correction', metavar='JSON',
+                    help='correct /imu/data_raw\'s gyro by this K (orientrack calibrate-gyro) '
+                    'and run the filter on it (implies --run)')
     ev.add_argument('--out', default='out/evaluate', help='plot folder (default out/evaluate)')
     ev.set_defaults(func=cmd_evaluate)
     r = sub.add_parser('record', help='record the graph outputs (or --topics) to a bag',
@@ -261,6 +353,38 @@ def build_parser():
     c.add_argument('-o', '--output', default='calibration.json', help='output JSON')
     c.add_argument('--loo', action='store_true', help='report leave-one-out errors')
     c.set_defaults(func=cmd_calibrate)
+    cg = sub.add_parser('calibrate-gyro', help='fit a gyro scale/misalignment correction of '
+                        'SI recordings against ground truth',
+                        description='Fits K (omega_corrected = K @ omega, 3x3 symmetric: '
+                        'scale and non-orthogonality) against motion capture on recordings '
+                        'already in SI units: BROAD .mat trials or bags with /imu/data_raw '
+                        'and /ground_truth/orientation. Orientation increments over windows, '
+                        'bias from each recording\'s rest at the start, clock offset '
+                        'estimated. Use the JSON with `orientrack evaluate '
+                        '--gyro-correction` or GyroCorrection.apply().')
+    cg.add_argument('recordings', nargs='+', help='BROAD NN_*.mat files and/or bag folders')
+    cg.add_argument('-o', '--output', default='gyro_correction.json', help='output JSON')
+    cg.add_argument('--window', type=float, default=2.0, help='increment window, s (default 2)')
+    cg.add_argument('--components', choices=['all', 'vertical'], default='all',
+                    help='world-frame increment components fitted (default all)')
+    cg.add_argument('--bias', choices=['rest', 'fit'], default='rest',
+                    help='rest: each recording\'s rest mean at the start (default); fit: '
+                    'fitted per recording')
+    cg.add_argument('--rest-duration', type=float, default=1.0,
+                    help='s of the stationary start whose gyro mean is the bias (default 1)')
+    cg.add_argument('--select', action='store_true',
+                    help='choose window and components by leave-one-recording-out among '
+                    '1/2/5/10 s x all/vertical (overrides --window/--components)')
+    cg.add_argument('--min-rotation', type=float, default=90.0,
+                    help='refuse a fit whose least-excited direction has less rotation, deg '
+                    '(default 90)')
+    cg.add_argument('--loo', action='store_true',
+                    help='report leave-one-out errors of the UKF, raw vs corrected')
+    cg.add_argument('--smooth', action='store_true', help='--loo with the RTS smoother')
+    cg.add_argument('--body-alignment', action='store_true',
+                    help='--loo on bags: also remove a constant IMU-to-body rotation (always '
+                    'on for BROAD .mat files)')
+    cg.set_defaults(func=cmd_calibrate_gyro)
     e = sub.add_parser('import-ese650', help='ESE 650 imuRawN.mat (+ viconRotN, camN) -> bag',
                        description='Converts an ESE 650 recording into a rosbag2 bag with '
                        '/imu/data_raw (SI units through the calibration), /camera/image_raw + '

@@ -1,6 +1,7 @@
 """Gyro correction (scale + misalignment) fitted against ground truth on SI data."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -168,3 +169,51 @@ def test_leave_one_out_rule_selection_returns_one_of_the_rules():
     assert sorted(scores) == [0, 1] and all(len(v) == 3 for v in scores.values())
     with pytest.raises(OrientrackError, match='at least 3'):
         fs.select([0, 1])
+
+
+def _broad_mat(path, d, rate=200.0):
+    """Write a synthetic recording as a BROAD trial .mat (opt_quat w, x, y, z)."""
+    import scipy.io
+    scipy.io.savemat(path, {'imu_gyr': d['gyro'], 'imu_acc': d['accel'],
+                            'opt_quat': d['q'][:, [3, 0, 1, 2]], 'sampling_rate': rate,
+                            'imu_mag': np.tile([20.0, 0.0, -40.0], (d['t'].shape[0], 1)),
+                            'movement': (d['t'] >= 10.0).astype(np.uint8)})
+
+
+def test_cli_calibrate_gyro_fits_reports_leave_one_out_and_evaluate_applies_it(
+        tmp_path, capsys):
+    from orientrack_ros.cli import main
+    paths = []
+    for seed in (1, 2, 3):
+        p = str(tmp_path / f'{seed:02d}_synthetic.mat')
+        _broad_mat(p, _recording(seed))
+        paths.append(p)
+    out = str(tmp_path / 'gyro.json')
+    assert main(['calibrate-gyro', *paths, '-o', out, '--rest-duration', '9', '--loo']) == 0
+    text = capsys.readouterr().out
+    c = GyroCorrection.from_json(out)
+    np.testing.assert_allclose(c.K, K_TRUE, atol=3e-4)
+    assert c.fitted_on == [os.path.basename(p) for p in paths]
+    rows = [ln for ln in text.splitlines() if ln.startswith('| 0')]
+    assert len(rows) == 3
+    raw, cor = (float(x.split('/')[2]) for x in
+                [ln for ln in text.splitlines() if ln.startswith('| mean')][0].split('|')[2:4])
+    assert raw > 1.0 and cor < 0.3 * raw, text
+    # evaluate runs the filter on the corrected gyro of a bag
+    from orientrack_ros.io.importers import import_broad
+    bag = str(tmp_path / 'bag')
+    import_broad(paths[2], bag)
+    heading = {}
+    for extra in ([], ['--gyro-correction', out]):
+        assert main(['evaluate', bag, '--run', '--out', str(tmp_path / 'ev'), *extra]) == 0
+        text = capsys.readouterr().out
+        assert ('gyro corrected by gyro.json' in text) == bool(extra)
+        row = [ln for ln in text.splitlines() if ln.startswith('| orientrack UKF')][0]
+        heading[bool(extra)] = float(row.split('|')[4])
+    assert heading[False] > 1.0 and heading[True] < 0.3 * heading[False], heading
+    # a bad file is a clear error, not a traceback
+    bad = tmp_path / 'bad.json'
+    bad.write_text('{}')
+    assert main(['evaluate', paths[0], '--gyro-correction', str(bad)]) == 2
+    assert main(['calibrate-gyro', paths[0], '-o', out, '--loo']) == 2
+    assert 'error' in capsys.readouterr().err

@@ -356,6 +356,8 @@ class GyroCorrection:
         try:
             with open(path) as f:
                 d = json.load(f)
+            if not isinstance(d, dict) or 'matrix' not in d:
+                raise ValueError('no "matrix"')
             out = cls(**d)
         except (OSError, ValueError, TypeError) as e:
             raise OrientrackError(f'cannot read gyro correction {str(path)!r}: {e}') from None
