@@ -211,6 +211,14 @@ def test_cli_calibrate_gyro_fits_reports_leave_one_out_and_evaluate_applies_it(
         row = [ln for ln in text.splitlines() if ln.startswith('| orientrack UKF')][0]
         heading[bool(extra)] = float(row.split('|')[4])
     assert heading[False] > 1.0 and heading[True] < 0.3 * heading[False], heading
+    # bags with ground truth fit as the .mat files do
+    out2 = str(tmp_path / 'gyro_bag.json')
+    assert main(['calibrate-gyro', bag, paths[0], paths[1], '-o', out2,
+                 '--rest-duration', '9']) == 0
+    capsys.readouterr()
+    c2 = GyroCorrection.from_json(out2)
+    assert c2.fitted_on[0] == 'bag'
+    np.testing.assert_allclose(c2.K, c.K, atol=1e-4)
     # a bad file is a clear error, not a traceback
     bad = tmp_path / 'bad.json'
     bad.write_text('{}')
