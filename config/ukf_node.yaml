@@ -30,6 +30,8 @@ ukf_node:
     gravity: 9.80665
     # process noise while the gyro is frozen, rad/sqrt(s) [1e-06, 100.0]
     gyro_fault_noise: 1.0
+    # gyro scale/misalignment correction K (row-major 3x3, applied as K @ omega after gyro_scale; orientrack calibrate-gyro fits it against motion capture) (read-only)
+    gyro_matrix: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     # process noise, rad/sqrt(s) (angle random walk) [1e-06, 10.0]
     gyro_noise: 0.01
     # factor applied to the incoming angular_velocity (0.0174533 for a driver that publishes deg/s) [1e-06, 1000000.0]

@@ -194,6 +194,8 @@ def cmd_calibrate_gyro(args):
           f'{rule["components"]} components, bias: {c.bias}): {c.describe()}; time offsets '
           + ', '.join(f'{1000 * o:.1f}' for o in c.time_offsets) + f' ms -> {args.output}')
     print('K = ' + np.array2string(c.K, precision=5, suppress_small=False))
+    print('ukf_node: --ros-args -p "gyro_matrix:=['
+          + ', '.join(repr(float(x)) for x in c.K.ravel()) + ']"')
     if not args.loo:
         return 0
     if n < 2:

@@ -297,6 +297,56 @@ def test_input_rate_counts_the_last_window_only(monkeypatch):
     assert w.rate() == pytest.approx(3.5)
 
 
+def test_gyro_matrix_corrects_a_miscalibrated_gyro_and_bad_ones_are_refused(tmp_path):
+    """gyro_matrix (e.g. from orientrack calibrate-gyro) is applied to every sample: a
+    driver whose gyro reads 4-6 % off with cross-axis coupling publishes, through the
+    node, the true rate minus the bias; a matrix that is no calibration stops the node
+    with the reason."""
+    K = np.array([[1.05, 0.03, 0.0], [0.0, 0.96, -0.02], [0.01, 0.0, 1.04]])
+    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
+                                    '-p', 'input_reliability:=reliable',
+                                    '-p', 'input_depth:=1000', '-p', 'gyro_matrix:=['
+                                    + ', '.join(repr(float(x)) for x in K.ravel()) + ']'],
+                       log_dir=str(tmp_path))
+    peer = Spinner()
+    try:
+        g = {'peer': peer, 'imu': peer.collect(Imu, 'imu/data', DEEP),
+             'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
+             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000)}
+        assert peer.wait_for_subscriber(g['pub']), node.output()
+        assert peer.wait_for(lambda: g['diag'], 20), node.output()
+        d = imu_samples(SynthConfig(duration=8.0, imu_rate=200.0, seed=2))
+        t = d['t'] + 1000.0
+        raw = d['gyro'] @ np.linalg.inv(K).T        # what the miscalibrated gyro reads
+        assert np.median(np.linalg.norm(raw - d['gyro'], axis=1)) > 0.02   # visibly off
+        send(g, t, raw, d['accel'], pace=0.005)
+        expected = len(t) - (int(np.sum(t - t[0] < 1.0)) + 1)
+        assert peer.wait_for(lambda: len(g['imu']) >= expected, 10), (len(g['imu']), expected)
+        idx = np.searchsorted(t, np.array([stamp_of(m) for m in g['imu']]) - 1e-7)
+        out = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z]
+                        for m in g['imu']])
+        err = np.linalg.norm(out - (d['gyro'][idx] - d['bias'][idx]), axis=1)
+        assert np.median(err[len(err) // 2:]) < 0.005, np.median(err)   # bias converged
+        q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
+                      for m in g['q']])
+        assert orientation_errors(q, d['q'][idx]).total < 2.0
+        assert 'gyro_matrix=' in node.output()           # the effective value is logged
+    finally:
+        peer.close()
+        assert node.stop() == 0, node.output()
+    for bad, why in (('[1.0, 0.0, 0.0]', '9 finite numbers'),
+                     ('[0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1]', 'determinant')):
+        node = NodeProcess('ukf_node', ['--ros-args', '-p', f'gyro_matrix:={bad}'],
+                           log_dir=str(tmp_path))
+        assert node.wait_for_output(why, 60), node.output()
+        end = time.monotonic() + 60
+        while node.alive() and time.monotonic() < end:
+            time.sleep(0.1)
+        assert not node.alive(), node.output()
+        assert node.stop() != 0, node.output()
+
+
 def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
     """'auto' input reliability: a reliable driver already streaming when the node sees it.
 

@@ -150,6 +150,11 @@ class UkfNode(Node):
         self.gyro_scale = declare(self, 'gyro_scale', 1.0, 'factor applied to the incoming '
                                   'angular_velocity (0.0174533 for a driver that publishes '
                                   'deg/s)', 1e-6, 1e6)
+        self._gyro_k = self._gyro_matrix(declare(
+            self, 'gyro_matrix', [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            'gyro scale/misalignment correction K (row-major 3x3, applied as K @ omega '
+            'after gyro_scale; orientrack calibrate-gyro fits it against motion capture)',
+            read_only=True))
         diag_period = declare(self, 'diagnostics_period', 1.0,
                               'period of /diagnostics, s', 0.05, 3600.0, read_only=True)
         self.publish_every = declare(self, 'publish_every', 1,
@@ -224,7 +229,8 @@ class UkfNode(Node):
         self._out_q = conv.QuaternionStampedCdr(self.world_frame)
         log_effective(self, list(UKF_PARAMS) + [
             'world_frame', 'publish_rpy', 'max_gap', 'time_jump_threshold', 'max_accel',
-            'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'input_reliability',
+            'min_accel', 'max_gyro', 'accel_scale', 'gyro_scale', 'gyro_matrix',
+            'input_reliability',
             'input_depth', 'input_queue_time', 'input_batch_wait', 'input_batch_above_hz',
             'diagnostics_period',
             'publish_every', 'max_outputs_per_batch'])
@@ -237,6 +243,22 @@ class UkfNode(Node):
                if self.filter.implementation == 'numba' else
                f'filtering with the numpy reference while the compiled kernel is prepared '
                f'in the background ({cache_dir_note()})'))
+
+    @staticmethod
+    def _gyro_matrix(values):
+        """The rows of gyro_matrix as float tuples, or None for the identity."""
+        k = np.asarray(list(values), dtype=float)
+        if k.shape != (9,) or not np.all(np.isfinite(k)):
+            raise SystemExit(f'gyro_matrix must be 9 finite numbers (row-major 3x3), got '
+                             f'{list(values)!r}')
+        k = k.reshape(3, 3)
+        det = float(np.linalg.det(k))
+        if not 0.5 <= det <= 2.0:
+            raise SystemExit(f'gyro_matrix has determinant {det:.4g}: a scale/misalignment '
+                             'correction is close to the identity (0.5 <= det <= 2)')
+        if np.array_equal(k, np.eye(3)):
+            return None
+        return tuple(tuple(row) for row in k.tolist())
 
     def _queue_needed(self):
         """Queue depth that holds ``input_queue_time`` s at the input rate of the last 2 s."""
@@ -392,6 +414,7 @@ class UkfNode(Node):
         isfinite, sqrt = math.isfinite, math.sqrt
         gyro_scale, accel_scale = self.gyro_scale, self.accel_scale
         scaled = gyro_scale != 1.0 or accel_scale != 1.0
+        gk = self._gyro_k
         check_add = self.input_check.add
         for raw in batch:
             try:
@@ -417,6 +440,10 @@ class UkfNode(Node):
                 ax, ay, az = ax * accel_scale, ay * accel_scale, az * accel_scale
                 if accel_scale != 1.0:
                     acc_out = (ax, ay, az)
+            if gk is not None:
+                (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = gk
+                gx, gy, gz = (k00 * gx + k01 * gy + k02 * gz, k10 * gx + k11 * gy + k12 * gz,
+                              k20 * gx + k21 * gy + k22 * gz)
             stamp = sec + nsec * 1e-9
             if stamp != 0.0:    # before the range checks: gravity removed is a zero vector
                 check_add(stamp, (gx, gy, gz), (ax, ay, az))
