@@ -206,7 +206,7 @@ class GapCounter:
     SPAN_AGREE = 1e-3     #: the floor fits may differ from the span period by this much
 
     def _span_period(self, p):
-        """The period from the spans of ``SPAN`` steps near ``SPAN * p`` (or None).
+        """Return the period from the spans of ``SPAN`` steps near ``SPAN * p`` (or None).
 
         A span of 32 steps that lost no sample and starts and ends on schedule is 32
         periods long, to 1/32 of the stamp jitter; a lost sample makes it 3 % longer,

@@ -81,8 +81,11 @@ class RateWindow:
     since = None   #: perf_counter() of the first sample
 
     def measured(self, min_seconds=0.5):
-        """The rate over the part of the window samples have come for (rate() counts
-        the whole span from the start on), or None before ``min_seconds`` of them."""
+        """Return the rate over the part of the window that samples have come for.
+
+        (``rate()`` divides by the whole span from the start on.) None before
+        ``min_seconds`` of samples.
+        """
         if self.since is None:
             return None
         covered = min(self.span, time.perf_counter() - self.since)

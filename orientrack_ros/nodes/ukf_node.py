@@ -246,7 +246,7 @@ class UkfNode(Node):
 
     @staticmethod
     def _gyro_matrix(values):
-        """The rows of gyro_matrix as float tuples, or None for the identity."""
+        """Return the rows of gyro_matrix as float tuples, or None for the identity."""
         k = np.asarray(list(values), dtype=float)
         if k.shape != (9,) or not np.all(np.isfinite(k)):
             raise SystemExit(f'gyro_matrix must be 9 finite numbers (row-major 3x3), got '
