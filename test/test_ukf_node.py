@@ -297,6 +297,26 @@ def test_input_rate_counts_the_last_window_only(monkeypatch):
     assert w.rate() == pytest.approx(3.5)
 
 
+def stream(g, t, d, rate):
+    """Publish the samples on a schedule of ``rate`` Hz (not faster when behind)."""
+    start = time.monotonic()
+    for k in range(len(t)):
+        g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
+        rest = start + (k + 1) / rate - time.monotonic()
+        if rest > 0:
+            time.sleep(rest)
+
+
+def assert_every_output_once(g, t):
+    """Every published orientation once, in order, the last of them the last input."""
+    assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
+    expected = int(diag(g)['published'])
+    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+    stamps = np.array([stamp_of(m) for m in g['q']])
+    assert np.all(np.diff(stamps) > 0)                  # once each, in order
+    assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
+
+
 def test_gyro_matrix_corrects_a_miscalibrated_gyro_and_bad_ones_are_refused(tmp_path):
     """gyro_matrix (e.g. from orientrack calibrate-gyro) is applied to every sample: a
     driver whose gyro reads 4-6 % off with cross-axis coupling publishes, through the
@@ -364,12 +384,7 @@ def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
         assert peer.wait_for_subscriber(g['pub'], 60), node.output()
         d = imu_samples(SynthConfig(duration=5.0, imu_rate=500.0, seed=6))
         t = d['t'] + 2000.0
-        start = time.monotonic()
-        for k in range(len(t)):
-            g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
-            rest = start + (k + 1) / 500.0 - time.monotonic()
-            if rest > 0:
-                time.sleep(rest)
+        stream(g, t, d, 500.0)
         assert node.wait_for_output('old subscription destroyed', 20), node.output()
         # samples sent before the node's reader had matched our writer never reach it
         # (no node can know of them); from its first sample on, nothing may be lost:
@@ -383,12 +398,7 @@ def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
         assert diag(g)['missing_input_samples'] == '0', diag(g)
         assert diag(g)['input_reliability'] == 'reliable', diag(g)
         assert diag(g)['reliability_switches'] == '1', diag(g)
-        assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
-        expected = int(diag(g)['published'])
-        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
-        stamps = np.array([stamp_of(m) for m in g['q']])
-        assert np.all(np.diff(stamps) > 0)                  # once each, in order
-        assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
+        assert_every_output_once(g, t)
     finally:
         peer.close()
         assert node.stop() == 0, node.output()
@@ -410,12 +420,7 @@ def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_pa
         assert peer.wait_for(lambda: g['diag'], 30), node.output()
         d = imu_samples(SynthConfig(duration=6.0, imu_rate=500.0, seed=8))
         t = d['t'] + 3000.0
-        start = time.monotonic()
-        for k in range(len(t)):
-            g['pub'].publish(imu_msg(t[k], d['gyro'][k], d['accel'][k]))
-            rest = start + (k + 1) / 500.0 - time.monotonic()
-            if rest > 0:
-                time.sleep(rest)
+        stream(g, t, d, 500.0)
         assert node.wait_for_output('old subscription destroyed', 20), node.output()
         assert 'a queue of' in node.output(), node.output()
         assert peer.wait_for(lambda: diag(g).get('received') == str(len(t)), 20), \
@@ -423,12 +428,7 @@ def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_pa
         assert int(diag(g)['input_queue_depth']) >= 90, diag(g)
         assert int(diag(g)['input_queue_resizes']) >= 1, diag(g)
         assert diag(g)['missing_input_samples'] == '0', diag(g)
-        assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
-        expected = int(diag(g)['published'])
-        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
-        stamps = np.array([stamp_of(m) for m in g['q']])
-        assert np.all(np.diff(stamps) > 0)                  # once each, in order
-        assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
+        assert_every_output_once(g, t)
     finally:
         peer.close()
         assert node.stop() == 0, node.output()
