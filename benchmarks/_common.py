@@ -1,6 +1,7 @@
 """Shared pieces of the benchmark scripts: data sets, reference filters, timing."""
 
 import glob
+import math
 import os
 import sys
 import time
@@ -202,11 +203,15 @@ class CpuQuota:
         self.path = os.path.join(CGROUP_CPU, f'orientrack_bench_{os.getpid()}_{time.time_ns()}')
         os.mkdir(self.path)
         try:
-            period = int(period_ms * 1000)
+            # the kernel's smallest quota is 1 ms: below 1 ms per period the period grows
+            # (5 % of a core: 1 ms every 20 ms), so the fraction is what was asked for
+            period = min(1_000_000, max(int(period_ms * 1000), int(math.ceil(1000 / fraction))))
+            quota = max(1000, int(round(period * fraction)))
             with open(os.path.join(self.path, 'cpu.cfs_period_us'), 'w') as f:
                 f.write(str(period))
             with open(os.path.join(self.path, 'cpu.cfs_quota_us'), 'w') as f:
-                f.write(str(max(1000, int(period * fraction))))
+                f.write(str(quota))
+            self.period_ms, self.fraction = period / 1000, quota / period
         except OSError:
             self.remove()
             raise

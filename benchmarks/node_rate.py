@@ -297,7 +297,7 @@ def run(args, quota):
           f'{sched[1]:.2f} s (other processes had the cores), of {wall:.1f} s')
     if quota is not None:
         n, s = quota.throttled()
-        print(f'cgroup: {args.cpu_quota * 100:.0f} % of a core in {args.cpu_period_ms} ms '
+        print(f'cgroup: {quota.fraction * 100:.0f} % of a core in {quota.period_ms:g} ms '
               f'slices; throttled {n} times, {s:.1f} s')
     return {'real': real, 'inferred': inferred}
 
