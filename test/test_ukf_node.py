@@ -21,28 +21,43 @@ from orientrack_ros.io.synth import SynthConfig, imu_samples
 DEEP = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def peer_graph(peer, pub_depth):
+    """The test side of a ukf_node graph: imu/data, orientation and /diagnostics
+    collected (deep readers: the test process must not be the one that loses samples),
+    and the imu/data_raw publisher (history ``pub_depth``)."""
+    return {'peer': peer, 'imu': peer.collect(Imu, 'imu/data', DEEP),
+            'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
+            'diag': peer.collect(DiagnosticArray, '/diagnostics'),
+            'pub': peer.node.create_publisher(Imu, 'imu/data_raw', pub_depth)}
+
+
+def start_reliable(tmp_path, *params):
+    """ukf_node with reliable input (a loaded CI machine cannot lose samples at the DDS
+    level) and ``params`` (``name:=value``), and the test side of its graph, once both
+    are up (``g['node']``, ``g['peer']``: the caller stops and closes them)."""
+    args = ['--ros-args', '-p', 'diagnostics_period:=0.2', '-p', 'input_reliability:=reliable',
+            '-p', 'input_depth:=1000']
+    for p in params:
+        args += ['-p', p]
+    node = NodeProcess('ukf_node', args, log_dir=str(tmp_path))
+    peer = Spinner()
+    g = {'node': node, **peer_graph(peer, 1000)}
+    try:
+        assert peer.wait_for_subscriber(g['pub']), node.output()
+        assert peer.wait_for(lambda: g['diag'], 20), node.output()
+    except BaseException:
+        peer.close()
+        raise
+    return g
+
+
 @pytest.fixture
 def graph(tmp_path):
-    # reliable input so that a loaded CI machine cannot lose samples at the DDS level
-    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
-                                    '-p', 'input_reliability:=reliable',
-                                    '-p', 'input_depth:=1000'],
-                       log_dir=str(tmp_path))
-    peer = Spinner()
-    g = {
-        'node': node, 'peer': peer,
-        # deep readers: the test process must not be the one that loses samples
-        'imu': peer.collect(Imu, 'imu/data', DEEP),
-        'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
-        'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-        'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000),
-    }
-    assert peer.wait_for_subscriber(g['pub']), node.output()
-    assert peer.wait_for(lambda: g['diag'], 20), node.output()
+    g = start_reliable(tmp_path)
     yield g
-    peer.close()
-    code = node.stop()
-    assert code == 0, node.output()
+    g['peer'].close()
+    code = g['node'].stop()
+    assert code == 0, g['node'].output()
 
 
 def send(g, t, gyro, accel, pace=0.0015):
@@ -323,19 +338,10 @@ def test_gyro_matrix_corrects_a_miscalibrated_gyro_and_bad_ones_are_refused(tmp_
     node, the true rate minus the bias; a matrix that is no calibration stops the node
     with the reason."""
     K = np.array([[1.05, 0.03, 0.0], [0.0, 0.96, -0.02], [0.01, 0.0, 1.04]])
-    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
-                                    '-p', 'input_reliability:=reliable',
-                                    '-p', 'input_depth:=1000', '-p', 'gyro_matrix:=['
-                                    + ', '.join(repr(float(x)) for x in K.ravel()) + ']'],
-                       log_dir=str(tmp_path))
-    peer = Spinner()
+    g = start_reliable(tmp_path, 'gyro_matrix:=['
+                       + ', '.join(repr(float(x)) for x in K.ravel()) + ']')
+    node, peer = g['node'], g['peer']
     try:
-        g = {'peer': peer, 'imu': peer.collect(Imu, 'imu/data', DEEP),
-             'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
-             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000)}
-        assert peer.wait_for_subscriber(g['pub']), node.output()
-        assert peer.wait_for(lambda: g['diag'], 20), node.output()
         d = imu_samples(SynthConfig(duration=8.0, imu_rate=200.0, seed=2))
         t = d['t'] + 1000.0
         raw = d['gyro'] @ np.linalg.inv(K).T        # what the miscalibrated gyro reads
@@ -376,9 +382,7 @@ def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
                                     '-p', 'input_depth:=1000'], log_dir=str(tmp_path))
     peer = Spinner()
     try:
-        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
-             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', DEEP)}
+        g = peer_graph(peer, DEEP)
         # streaming from the moment the node's (best-effort) subscription matches: the
         # switch comes while samples flow
         assert peer.wait_for_subscriber(g['pub'], 60), node.output()
@@ -413,9 +417,7 @@ def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_pa
                                     '-p', 'input_depth:=20'], log_dir=str(tmp_path))
     peer = Spinner()
     try:
-        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
-             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', DEEP)}
+        g = peer_graph(peer, DEEP)
         assert peer.wait_for_subscriber(g['pub'], 60), node.output()
         assert peer.wait_for(lambda: g['diag'], 30), node.output()
         d = imu_samples(SynthConfig(duration=6.0, imu_rate=500.0, seed=8))
@@ -436,21 +438,11 @@ def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_pa
 
 def test_fast_input_is_taken_in_batches_and_every_sample_still_published(tmp_path):
     """Above input_batch_above_hz the node wakes once per input_batch_wait, loses nothing."""
-    node = NodeProcess('ukf_node', ['--ros-args', '-p', 'diagnostics_period:=0.2',
-                                    '-p', 'input_reliability:=reliable',
-                                    '-p', 'input_depth:=1000',
-                                    # a 200 Hz stream counts as fast here; 20 ms between
-                                    # wake-ups: about four samples per wake-up
-                                    '-p', 'input_batch_above_hz:=50.0',
-                                    '-p', 'input_batch_wait:=0.02'],
-                       log_dir=str(tmp_path))
-    peer = Spinner()
+    # a 200 Hz stream counts as fast here; 20 ms between wake-ups: about four samples
+    # per wake-up
+    g = start_reliable(tmp_path, 'input_batch_above_hz:=50.0', 'input_batch_wait:=0.02')
+    node, peer = g['node'], g['peer']
     try:
-        g = {'peer': peer, 'q': peer.collect(QuaternionStamped, 'orientation', DEEP),
-             'diag': peer.collect(DiagnosticArray, '/diagnostics'),
-             'pub': peer.node.create_publisher(Imu, 'imu/data_raw', 1000)}
-        assert peer.wait_for_subscriber(g['pub']), node.output()
-        assert peer.wait_for(lambda: g['diag'], 20), node.output()
         d = imu_samples(SynthConfig(duration=6.0, imu_rate=200.0, seed=4))
         t = d['t'] + 1000.0
         seen_on = False

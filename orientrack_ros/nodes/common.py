@@ -413,7 +413,8 @@ class AdaptiveSubscription:
 class InputThread:
     """A thread of its own that waits on a (hidden) :class:`AdaptiveSubscription`.
 
-    Each wake-up takes every message queued (up to ``limit``) and hands the list to
+    Each wake-up takes every message queued (up to four times the subscription's queue
+    depth, which can grow: ``AdaptiveSubscription.depth``) and hands the list to
     ``handle(messages, t_in)`` (``t_in``: ``time.perf_counter()`` at the wake-up).
     No executor is involved: an executor handles one message per wake-up and costs
     tens of microseconds each (measured in ``benchmarks/node_rate.py``), which past
@@ -425,16 +426,15 @@ class InputThread:
     GIL, a numpy call per batch) costs more than the samples, and taking them a few at a
     time cuts the CPU per sample by a third (``benchmarks/node_rate.py --rate 5000``) for
     at most ``batch_wait`` more latency. It never waits so long that more than a quarter of
-    the reader queue (``depth``) would fill meanwhile.
+    the reader queue would fill meanwhile.
     """
 
-    def __init__(self, node, adaptive, msg_type, handle, limit, name='input', batch_wait=0.0,
-                 batch_above_hz=0.0, depth=None):
+    def __init__(self, node, adaptive, msg_type, handle, name='input', batch_wait=0.0,
+                 batch_above_hz=0.0):
         import threading
         self._node, self._adaptive, self._type = node, adaptive, msg_type
-        self._handle, self._limit = handle, int(limit)
+        self._handle = handle
         self._batch_wait, self._batch_above = float(batch_wait), float(batch_above_hz)
-        self._depth = int(limit if depth is None else depth)
         # half a second: a driver catching up after a stall (a burst of samples at 1 kHz)
         # is not taken for fast input
         self._window = RateWindow(span=0.5)
@@ -487,8 +487,7 @@ class InputThread:
             ws.add_subscription(sub.handle)
         ws.wait(100_000_000)
         t_in = time.perf_counter()
-        # the queue can have been made deeper (AdaptiveSubscription's depth_for)
-        msg_type, limit = self._type, max(self._limit, 4 * self._adaptive.depth)
+        msg_type, limit = self._type, 4 * self._adaptive.depth
         batch, spans = [], []
         for sub in subs:
             take = sub.handle.take_message
@@ -534,8 +533,7 @@ class InputThread:
                         throttle_duration_sec=5.0)
                 if self.batching:
                     # the samples of the next wait fill at most a quarter of the queue
-                    depth = max(self._depth, self._adaptive.depth)
-                    wait = min(self._batch_wait, 0.25 * depth / self.rate)
+                    wait = min(self._batch_wait, 0.25 * self._adaptive.depth / self.rate)
                     rest = wait - (time.perf_counter() - t_in)
                     if rest > 0.0:
                         stop.wait(rest)

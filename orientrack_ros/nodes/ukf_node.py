@@ -173,7 +173,6 @@ class UkfNode(Node):
         batch_above = declare(self, 'input_batch_above_hz', 2000.0,
                               'input rate above which input_batch_wait applies', 0.0, 1e6,
                               read_only=True)
-        self._depth = depth
         self._params = self._read_ukf_params()
         # start on the numpy reference (same numbers, no compilation); the compiled kernel
         # is compiled in a subprocess (or loaded from numba's cache) and takes over
@@ -217,9 +216,8 @@ class UkfNode(Node):
                                         reliability, raw=True, hidden=threaded,
                                         depth_for=(self._queue_needed if self._queue_time > 0
                                                    else None))
-        self._input = (InputThread(self, self.sub, Imu, self._on_batch, 4 * depth,
-                                   name='ukf_input', batch_wait=batch_wait,
-                                   batch_above_hz=batch_above, depth=depth)
+        self._input = (InputThread(self, self.sub, Imu, self._on_batch, name='ukf_input',
+                                   batch_wait=batch_wait, batch_above_hz=batch_above)
                        if threaded else None)
         self.srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._clock_jump = None   # set by the clock jump callback, handled before the next sample
@@ -415,6 +413,8 @@ class UkfNode(Node):
         gyro_scale, accel_scale = self.gyro_scale, self.accel_scale
         scaled = gyro_scale != 1.0 or accel_scale != 1.0
         gk = self._gyro_k
+        if gk is not None:
+            (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = gk
         check_add = self.input_check.add
         for raw in batch:
             try:
@@ -441,7 +441,6 @@ class UkfNode(Node):
                 if accel_scale != 1.0:
                     acc_out = (ax, ay, az)
             if gk is not None:
-                (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = gk
                 gx, gy, gz = (k00 * gx + k01 * gy + k02 * gz, k10 * gx + k11 * gy + k12 * gz,
                               k20 * gx + k21 * gy + k22 * gz)
             stamp = sec + nsec * 1e-9
