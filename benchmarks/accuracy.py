@@ -24,7 +24,7 @@ Errors: RMS total / inclination / heading in degrees, as defined in
 ``orientrack_ros.core.metrics``. Run: ``.venv/bin/python benchmarks/accuracy.py``
 (``--quick``: defaults and peers only, no grid; ``--grid JSON``: cross-validate another
 grid, e.g. ``--grid '{"bias_noise": [1.5e-5, 5e-5]}'``, whose points must include the
-defaults). The smoother runs with the same
+defaults; ``--jobs N``: run the grid points in N processes). The smoother runs with the same
 parameters as the causal filter.
 """
 
@@ -42,9 +42,9 @@ from orientrack_ros.core.ukf import UKFParams, filter_and_smooth
 
 #: the grid: the parameters that matter, a few values each (defaults included)
 GRID = {
-    'accel_noise': [0.1, 0.2, 0.4],
-    'accel_tau': [0.75, 1.5, 3.0],
-    'gyro_noise': [0.005, 0.01],
+    'accel_noise': [0.1, 0.2],
+    'accel_activity': [0.0, 1.0, 2.0, 4.0],
+    'gyro_rate_noise': [0.0, 0.01, 0.02, 0.03],
 }
 FOLDS = 5
 FAMILIES = ('BROAD', 'ESE 650')
@@ -147,6 +147,19 @@ def cross_validate(recs, grid_scores, ref):
     return held, chosen
 
 
+#: the recordings, for run_point (set before the worker processes fork)
+_WORKER = {}
+
+
+def run_point(p):
+    """({name: causal scores}, {name: smoothed scores}) of grid point p on every recording."""
+    c, s = {}, {}
+    for r in _WORKER['recs']:
+        fq, sq = filter_and_smooth(r['rec'].t, r['rec'].gyro, r['rec'].accel, **p)
+        c[r['name']], s[r['name']] = score(r, fq), score(r, sq)
+    return c, s
+
+
 def main():
     """Print the per-recording tables, the cross-validation and the targets."""
     if not have_data():
@@ -170,17 +183,23 @@ def main():
     print(f'loaded {len(recs)} recordings, peers run in {time.perf_counter() - t0:.0f} s',
           file=sys.stderr)
     causal, smooth = [], []
-    for i, p in enumerate(points):
-        c, s = {}, {}
-        for r in recs:
-            fq, sq = filter_and_smooth(r['rec'].t, r['rec'].gyro, r['rec'].accel, **p)
-            c[r['name']], s[r['name']] = score(r, fq), score(r, sq)
+    jobs = int(sys.argv[sys.argv.index('--jobs') + 1]) if '--jobs' in sys.argv else 1
+    _WORKER['recs'] = recs
+    if jobs > 1:
+        import multiprocessing
+        pool = multiprocessing.get_context('fork').Pool(jobs)
+        results = pool.imap(run_point, points)
+    else:
+        results = map(run_point, points)
+    for i, (p, (c, s)) in enumerate(zip(points, results)):
         causal.append(c)
         smooth.append(s)
         print(f'grid {i + 1}/{len(points)} ({label(p)}): causal '
               f'{objective(recs, c, peers["VQF"]):.3f} x VQF, smoothed '
               f'{objective(recs, s, peers["offlineVQF"]):.3f} x offlineVQF '
               f'[{time.perf_counter() - t0:.0f} s]', file=sys.stderr)
+    if jobs > 1:
+        pool.close()
     d = points.index(default)
     columns = [('UKF', causal[d]), ('UKF smoothed', smooth[d])] + [
         (n, peers[n]) for n, _, _ in PEERS]

@@ -33,7 +33,7 @@ def test_compiled_smoother_equals_numpy_reference(synth):
     d = synth
     n = 800
     t, g, a = d['t'][:n], d['gyro'][:n], d['accel'][:n]
-    for kw in ({}, {'estimate_bias': False}):
+    for kw in ({}, {'estimate_bias': False}, {'gyro_rate_noise': 0.0, 'accel_activity': 0.0}):
         qa, ca = estimate_orientation(t, g, a, smooth=True, return_covariance=True, **kw)
         qb, cb = estimate_orientation(t, g, a, smooth=True, return_covariance=True,
                                       implementation='numpy', **kw)

@@ -49,10 +49,13 @@ def test_compiled_kernel_equals_numpy_reference(synth):
     a = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n])
     b = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n], implementation='numpy')
     np.testing.assert_allclose(a, b, atol=1e-10)
-    a2 = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n], estimate_bias=False)
-    b2 = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n], estimate_bias=False,
-                              implementation='numpy')
-    np.testing.assert_allclose(a2, b2, atol=1e-10)
+    for kw in ({'estimate_bias': False}, {'gyro_rate_noise': 0.0, 'accel_activity': 0.0}):
+        a2 = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n], **kw)
+        b2 = estimate_orientation(d['t'][:n], d['gyro'][:n], d['accel'][:n],
+                                  implementation='numpy', **kw)
+        np.testing.assert_allclose(a2, b2, atol=1e-10)
+    # the adaptive terms are on by default: they change the result
+    assert np.max(np.abs(a2 - a)) > 1e-6
 
 
 def test_heading_is_untouched_by_accelerometer_corrections():
@@ -127,6 +130,63 @@ def test_start_in_motion_under_vibration_or_swaying_finds_the_tilt(case):
     assert whole.inclination < 1.5 and whole.total < 10.0, whole
 
 
+def rotating_imu(rate, linear_accel, scale=0.0, seconds=60.0, seed=2):
+    """An IMU at 200 Hz, at rest for 2 s, then turning at body rate ``rate(t)`` (N, 3)
+    while its centre accelerates by ``linear_accel(t)`` (N, 3, world); the gyro reads
+    ``1 + scale`` times the true rate, plus noise and a bias."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds * 200)) / 200.0
+    moving = (t > 2.0)[:, None]
+    w = rate(t) * moving
+    q = np.empty((t.size, 4))
+    q[0] = (0.0, 0.0, 0.0, 1.0)
+    for k in range(1, t.size):
+        q[k] = quat.normalize(quat.multiply(
+            q[k - 1], quat.from_rotvec(0.5 * (w[k - 1] + w[k]) / 200.0)))
+    accel = quat.rotate_inverse(q, [0.0, 0.0, 9.80665] + linear_accel(t) * moving)
+    gyro = w * (1.0 + scale) + rng.normal(0, 0.003, w.shape) + [0.004, -0.003, 0.002]
+    return t, gyro, accel + rng.normal(0, 0.03, accel.shape), q
+
+
+def test_back_and_forth_acceleration_is_distrusted_and_the_tilt_kept():
+    # a cart or a hand carrying the IMU back and forth (0.45-0.7 Hz, 2-3 m/s^2) while it
+    # turns slowly: what the accel low-pass lets through is measured (accel_activity)
+    # and the accelerometer trusted less while it lasts
+    def rate(t):
+        return np.stack([0.15 * np.sin(0.4 * t), 0.12 * np.cos(0.3 * t), 0.2 + 0 * t], -1)
+
+    def lin(t):
+        return np.stack([3.0 * np.sin(2 * np.pi * 0.7 * t),
+                         2.0 * np.sin(2 * np.pi * 0.45 * t + 1), 0 * t], -1)
+    t, gyro, accel, q_true = rotating_imu(rate, lin)
+    score = t > 5.0
+    on = orientation_errors(estimate_orientation(t, gyro, accel), q_true, mask=score)
+    off = orientation_errors(estimate_orientation(t, gyro, accel, accel_activity=0.0),
+                             q_true, mask=score)
+    assert on.inclination < 0.75 * off.inclination, (on, off)
+    # and at rest it costs nothing: the same tilt as without the term
+    still = lambda t: np.zeros((t.size, 3))    # noqa: E731
+    t, gyro, accel, q_true = rotating_imu(still, still, seconds=20.0)
+    a = estimate_orientation(t, gyro, accel)
+    b = estimate_orientation(t, gyro, accel, accel_activity=0.0)
+    assert np.degrees(np.max(quat.angle_between(a, b))) < 0.05
+
+
+def test_fast_turns_with_a_gyro_scale_error_keep_the_tilt():
+    # a gyro 1 % off turning at up to 4 rad/s: the error it makes grows with the rate,
+    # and so does the process noise (gyro_rate_noise), so gravity pulls the tilt back
+    def rate(t):
+        return np.stack([2.0 * np.sin(0.9 * t), 1.5 * np.cos(0.7 * t), 3.0 + 0 * t], -1)
+    t, gyro, accel, q_true = rotating_imu(rate, lambda t: np.zeros((t.size, 3)), scale=0.01)
+    score = t > 5.0
+    on = orientation_errors(estimate_orientation(t, gyro, accel), q_true, mask=score)
+    off = orientation_errors(estimate_orientation(t, gyro, accel, gyro_rate_noise=0.0),
+                             q_true, mask=score)
+    # 4.0 against 4.7 deg: most of what is left is the accel low-pass, whose frame turns
+    # with the same wrong gyro (over accel_tau it lags by the error built up)
+    assert on.inclination < 0.9 * off.inclination, (on, off)
+
+
 def test_frozen_gyro_is_detected_and_not_integrated():
     d = imu_samples(SynthConfig(duration=20.0, seed=9, translation_m=0.05))
     g = d['gyro'].copy()
@@ -164,6 +224,11 @@ def test_bad_arguments_name_the_argument():
         estimate_orientation(t, g, a, gyro_nosie=1.0)
     with pytest.raises(OrientrackError, match='accel_noise must be > 0'):
         estimate_orientation(t, g, a, accel_noise=-1.0)
+    with pytest.raises(OrientrackError, match='gyro_rate_noise must be >= 0'):
+        estimate_orientation(t, g, a, gyro_rate_noise=-0.01)
+    with pytest.raises(OrientrackError, match='accel_activity must be a finite number'):
+        estimate_orientation(t, g, a, accel_activity=float('inf'))
+    estimate_orientation(t, g, a, gyro_rate_noise=0.0, accel_activity=0.0)   # 0: off
     f = OrientationUKF()
     with pytest.raises(OrientrackError, match='not initialised'):
         f.step(0.01, np.zeros(3), np.zeros(3))

@@ -55,7 +55,9 @@ P_MAX_DT = 16         # s: dt is clamped to this
 P_REST_TAU = 17       # s: low-pass time constant of the rest detector
 P_ACCEL_TAU = 18      # s: low-pass time constant of the accel in the gyro-strapdown frame
 P_FROZEN_RATIO = 19   # frozen gyro: accel range must exceed this times what the rate explains
-N_PRM = 20
+P_RATE_NOISE = 20     # sqrt(s): process noise per rad/s of rotation rate (gyro scale errors)
+P_ACTIVITY = 21       # rad: accel noise per g of rms linear acceleration (A_ACT)
+N_PRM = 22
 
 # detector state indices
 A_LP_GYRO = 0     # 3: low-passed gyro
@@ -74,7 +76,10 @@ A_ACC_T = A_RING + FROZEN_WINDOW * 6   # s of accel averaged in the low-pass so 
 A_FORCE_FROZEN = A_ACC_T + 1   # set by the offline smoother: judge this sample frozen
 A_ZM = A_FORCE_FROZEN + 1      # 3: set by the offline smoother: the low-passed accel to use
 A_ZM_SET = A_ZM + 3            # 1 while A_ZM replaces the causal low-pass's output
-N_AUX = A_ZM_SET + 1
+A_LP2 = A_ZM_SET + 1           # 3: accel minus its low-pass, low-passed over ACT_TAU
+A_ACT = A_LP2 + 3              # mean square of A_LP2 over accel_tau, (m/s^2)^2
+ACT_TAU = 0.1                  # s: see lowpass_accel
+N_AUX = A_ACT + 1
 
 # flags returned by ukf_step (bit mask)
 F_ACCEL_USED = 1
@@ -248,6 +253,7 @@ def seed_lowpass(aux, accel, elapsed):
     """
     aux[A_QGYR:A_QGYR + 4] = (0.0, 0.0, 0.0, 1.0)
     aux[A_ACC_LP:A_ACC_LP + 3] = accel
+    aux[A_LP2:A_LP2 + 3] = 0.0
     aux[A_ACC_INIT] = 1.0
     aux[A_ACC_T] = elapsed
 
@@ -288,6 +294,7 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     lp = aux[A_ACC_LP:A_ACC_LP + 3]
     if aux[A_ACC_INIT] == 0.0 or frozen:
         lp[0], lp[1], lp[2] = ix, iy, iz
+        aux[A_LP2], aux[A_LP2 + 1], aux[A_LP2 + 2] = 0.0, 0.0, 0.0
         aux[A_ACC_INIT] = 1.0
         aux[A_ACC_T] = 0.0
     else:
@@ -299,6 +306,17 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
         lp[0] += alpha * (ix - lp[0])
         lp[1] += alpha * (iy - lp[1])
         lp[2] += alpha * (iz - lp[2])
+        # linear acceleration: the accel's departure from the low-pass, itself low-passed
+        # over ACT_TAU (vibration above a few Hz, which the low-pass removes whole, is
+        # not counted); its mean square sets how much the measurement is trusted
+        # (accel_activity)
+        l2 = aux[A_LP2:A_LP2 + 3]
+        beta = dt / (ACT_TAU + dt)
+        l2[0] += beta * (ix - lp[0] - l2[0])
+        l2[1] += beta * (iy - lp[1] - l2[1])
+        l2[2] += beta * (iz - lp[2] - l2[2])
+        d2 = l2[0] ** 2 + l2[1] ** 2 + l2[2] ** 2
+        aux[A_ACT] += alpha * (d2 - aux[A_ACT])
     # back into body axes: conj(qg) * lp * qg
     x, y, z = -x, -y, -z
     tx = 2.0 * (y * lp[2] - z * lp[1])
@@ -309,6 +327,15 @@ def lowpass_accel(aux, gyro, accel, bias, dt, prm, frozen, out):
     out[2] = lp[2] + w * tz + (x * ty - y * tx)
     if aux[A_ZM_SET] != 0.0:
         out[0], out[1], out[2] = aux[A_ZM], aux[A_ZM + 1], aux[A_ZM + 2]
+
+
+@njit(cache=True)
+def process_var(gyro, b, prm, frozen):
+    """Orientation process noise density, rad^2/s: angle random walk plus rate-proportional."""
+    if frozen:
+        return prm[P_FAULT_NOISE] ** 2
+    r2 = (gyro[0] - b[0]) ** 2 + (gyro[1] - b[1]) ** 2 + (gyro[2] - b[2]) ** 2
+    return prm[P_GYRO_NOISE] ** 2 + prm[P_RATE_NOISE] ** 2 * r2
 
 
 @njit(cache=True)
@@ -330,10 +357,10 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     w = np.empty(3)
     for i in range(3):
         w[i] = 0.0 if frozen else gyro[i]
-    qn = prm[P_FAULT_NOISE] if frozen else prm[P_GYRO_NOISE]
+    qv = process_var(gyro, b, prm, frozen)
     Pq = P.copy()
     for i in range(3):
-        Pq[i, i] += qn * qn * dt
+        Pq[i, i] += qv * dt
     if n == 6:
         for i in range(3, 6):
             Pq[i, i] += prm[P_BIAS_NOISE] ** 2 * dt
@@ -428,7 +455,8 @@ def ukf_step(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
             up_in_body(sq[j], Z[j])
             for i in range(3):
                 zbar[i] += Z[j, i] / m
-        r = prm[P_ACCEL_NOISE] ** 2 * (1.0 + (dev / prm[P_ACCEL_ADAPT]) ** 2)
+        r = prm[P_ACCEL_NOISE] ** 2 * (1.0 + (dev / prm[P_ACCEL_ADAPT]) ** 2) + (
+            prm[P_ACTIVITY] ** 2 * aux[A_ACT] / (g * g))
         Pzz = np.zeros((3, 3))
         Pxz = np.zeros((n, 3))
         for j in range(m):

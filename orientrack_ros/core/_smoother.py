@@ -247,10 +247,10 @@ def predict(q, b, P, gyro, dt, prm, frozen, qm, bm, Pp, G):
     n = P.shape[0]
     if dt > prm[K.P_MAX_DT]:
         dt = prm[K.P_MAX_DT]
-    qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
+    qv = K.process_var(gyro, b, prm, frozen)
     Pq = P.copy()
     for i in range(3):
-        Pq[i, i] += qn * qn * dt
+        Pq[i, i] += qv * dt
     if n == 6:
         for i in range(3, 6):
             Pq[i, i] += prm[K.P_BIAS_NOISE] ** 2 * dt

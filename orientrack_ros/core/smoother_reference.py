@@ -14,8 +14,8 @@ def predict_reference(q, b, P, gyro, dt, prm, frozen):
     """Redo the filter's prediction from (q, b, P); return (qm, bm, Pp, G)."""
     n = P.shape[0]
     dt = min(dt, prm[K.P_MAX_DT])
-    qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
-    noise = np.full(n, qn ** 2 * dt)
+    qv = K.process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
+    noise = np.full(n, qv * dt)
     if n == 6:
         noise[3:] = prm[K.P_BIAS_NOISE] ** 2 * dt
     Pq = P + np.diag(noise)

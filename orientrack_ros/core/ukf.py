@@ -35,15 +35,21 @@ from .errors import OrientrackError
 GRAVITY = 9.80665
 
 
+#: parameters that may be 0 (0 turns the term off)
+ZERO_ALLOWED = frozenset({'init_duration', 'gyro_rate_noise', 'accel_activity'})
+
+
 @dataclass
 class UKFParams:
     """Tunables of :class:`OrientationUKF`, with units. Defaults suit MEMS IMUs at 100-1000 Hz."""
 
     gyro_noise: float = 0.01          #: rad/sqrt(s), process noise (angle random walk)
+    gyro_rate_noise: float = 0.02     #: sqrt(s), process noise per rad/s of rate (scale errors)
     bias_noise: float = 5e-5          #: rad/s/sqrt(s), gyro bias random walk
     accel_noise: float = 0.1          #: rad, noise of the measured gravity direction
     accel_gate: float = 0.5           #: | |a_lp| - g | / g above which the accel update is skipped
     accel_adapt: float = 0.2          #: | |a_lp| - g | / g at which the accel noise doubles
+    accel_activity: float = 2.0       #: rad of accel noise per g of rms linear acceleration
     gravity: float = GRAVITY          #: m/s^2
     max_iterations: int = 20          #: cap of the quaternion-mean iterations
     mean_tolerance: float = 1e-9      #: rad, convergence threshold of the quaternion mean
@@ -76,7 +82,7 @@ class UKFParams:
                 continue
             if not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
                 raise OrientrackError(f'{f.name} must be a finite number, got {v!r}')
-            if f.name != 'init_duration' and v <= 0:
+            if f.name not in ZERO_ALLOWED and v <= 0:
                 raise OrientrackError(f'{f.name} must be > 0, got {v!r}')
             if v < 0:
                 raise OrientrackError(f'{f.name} must be >= 0, got {v!r}')
@@ -113,6 +119,8 @@ class UKFParams:
         v[K.P_MAX_DT] = self.max_dt
         v[K.P_REST_TAU] = self.rest_tau
         v[K.P_ACCEL_TAU] = self.accel_tau
+        v[K.P_RATE_NOISE] = self.gyro_rate_noise
+        v[K.P_ACTIVITY] = self.accel_activity
         return v
 
     def as_dict(self):

@@ -23,8 +23,8 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     flags = _detect(aux, gyro, accel, b, dt, prm)
     frozen = bool(flags & K.F_FROZEN)
     w = np.zeros(3) if frozen else np.asarray(gyro, dtype=float)
-    qn = prm[K.P_FAULT_NOISE] if frozen else prm[K.P_GYRO_NOISE]
-    noise = np.full(n, qn ** 2 * dt)
+    qv = K.process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
+    noise = np.full(n, qv * dt)
     if n == 6:
         noise[3:] = prm[K.P_BIAS_NOISE] ** 2 * dt
     Pq = P + np.diag(noise)
@@ -62,8 +62,9 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
         Z = quat.rotate_inverse(sq, np.array([0.0, 0.0, 1.0]))
         zbar = Z.mean(axis=0)
         dZ = Z - zbar
-        Pzz = dZ.T @ dZ / m + np.eye(3) * prm[K.P_ACCEL_NOISE] ** 2 * (
+        Pzz = dZ.T @ dZ / m + np.eye(3) * (prm[K.P_ACCEL_NOISE] ** 2 * (
             1.0 + (dev / prm[K.P_ACCEL_ADAPT]) ** 2)
+            + prm[K.P_ACTIVITY] ** 2 * aux[K.A_ACT] / prm[K.P_GRAVITY] ** 2)
         Pxz = W.T @ dZ / m
         gain = Pxz @ np.linalg.inv(Pzz)
         u = quat.rotate_inverse(qm, np.array([0.0, 0.0, 1.0]))

@@ -30,11 +30,16 @@ from .params import declare, log_effective, result
 #: UKF parameters: description, range
 UKF_PARAMS = {
     'gyro_noise': ('process noise, rad/sqrt(s) (angle random walk)', 1e-6, 10.0),
+    'gyro_rate_noise': ('process noise per rad/s of rotation rate, sqrt(s) (gyro scale and '
+                        'misalignment errors; 0: off)', 0.0, 1.0),
     'bias_noise': ('gyro bias random walk, rad/s/sqrt(s)', 1e-9, 1.0),
     'accel_noise': ('noise of the measured gravity direction, rad', 1e-4, 3.0),
     'accel_gate': ('skip the accel update when ||a_lp|-g|/g exceeds this (a_lp: the '
                    'low-passed accel)', 1e-3, 10.0),
     'accel_adapt': ('||a_lp|-g|/g at which the accel noise doubles', 1e-3, 10.0),
+    'accel_activity': ('accel noise added per g of rms linear acceleration (the accel minus '
+                       'its low-pass, averaged over 0.1 s, rms over accel_tau), rad; 0: off',
+                       0.0, 100.0),
     'gravity': ('gravity, m/s^2', 1.0, 20.0),
     'max_iterations': ('cap of the quaternion-mean iterations', 1, 100),
     'mean_tolerance': ('quaternion-mean convergence threshold, rad', 1e-15, 1e-2),
