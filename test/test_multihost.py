@@ -91,7 +91,13 @@ def test_namespaces_are_removed_in_every_outcome(how):
     if how != 'raise':
         assert all(n in listed for n in names)
         p.send_signal(getattr(signal, how))
-    p.wait(20)
+    try:
+        # generous: namespace teardown waits on the kernel, slow on a loaded machine (a
+        # full run once took over 20 s here)
+        p.wait(120)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        pytest.fail(f'child still running 120 s after {how}: {p.communicate()[1][-2000:]}')
     if how == 'SIGKILL':
         # nothing can run in a SIGKILLed process: the next Link sweeps what it left
         with netns.Link():
