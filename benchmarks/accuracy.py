@@ -44,7 +44,7 @@ from orientrack_ros.core.ukf import UKFParams, filter_and_smooth
 GRID = {
     'accel_noise': [0.1, 0.2],
     'accel_activity': [0.0, 1.0, 2.0, 4.0],
-    'gyro_rate_noise': [0.0, 0.01, 0.02, 0.03],
+    'gyro_rate_noise': [0.0, 0.005, 0.01],
 }
 FOLDS = 5
 FAMILIES = ('BROAD', 'ESE 650')

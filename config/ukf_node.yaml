@@ -3,7 +3,7 @@
 ukf_node:
   ros__parameters:
     # accel noise added per g of rms linear acceleration (the accel minus its low-pass, averaged over 0.1 s, rms over accel_tau), rad; 0: off [0.0, 100.0]
-    accel_activity: 2.0
+    accel_activity: 1.0
     # ||a_lp|-g|/g at which the accel noise doubles [0.001, 10.0]
     accel_adapt: 0.2
     # skip the accel update when ||a_lp|-g|/g exceeds this (a_lp: the low-passed accel) [0.001, 10.0]
@@ -37,7 +37,7 @@ ukf_node:
     # process noise, rad/sqrt(s) (angle random walk) [1e-06, 10.0]
     gyro_noise: 0.01
     # process noise per rad/s of rotation rate, sqrt(s) (gyro scale and misalignment errors; 0: off) [0.0, 1.0]
-    gyro_rate_noise: 0.02
+    gyro_rate_noise: 0.01
     # factor applied to the incoming angular_velocity (0.0174533 for a driver that publishes deg/s) [1e-06, 1000000.0]
     gyro_scale: 1.0
     # initial bias std after a rest start, rad/s [1e-06, 10.0]

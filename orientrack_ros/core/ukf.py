@@ -44,12 +44,12 @@ class UKFParams:
     """Tunables of :class:`OrientationUKF`, with units. Defaults suit MEMS IMUs at 100-1000 Hz."""
 
     gyro_noise: float = 0.01          #: rad/sqrt(s), process noise (angle random walk)
-    gyro_rate_noise: float = 0.02     #: sqrt(s), process noise per rad/s of rate (scale errors)
+    gyro_rate_noise: float = 0.01     #: sqrt(s), process noise per rad/s of rate (scale errors)
     bias_noise: float = 5e-5          #: rad/s/sqrt(s), gyro bias random walk
     accel_noise: float = 0.1          #: rad, noise of the measured gravity direction
     accel_gate: float = 0.5           #: | |a_lp| - g | / g above which the accel update is skipped
     accel_adapt: float = 0.2          #: | |a_lp| - g | / g at which the accel noise doubles
-    accel_activity: float = 2.0       #: rad of accel noise per g of rms linear acceleration
+    accel_activity: float = 1.0       #: rad of accel noise per g of rms linear acceleration
     gravity: float = GRAVITY          #: m/s^2
     max_iterations: int = 20          #: cap of the quaternion-mean iterations
     mean_tolerance: float = 1e-9      #: rad, convergence threshold of the quaternion mean
