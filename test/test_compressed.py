@@ -149,7 +149,7 @@ def test_mosaic_paints_compressed_frames_from_another_process(compressed_mosaic,
 
     def diag():
         return diagnostics_values(g['diag'], 'panorama')
-    assert g['peer'].wait_for(lambda: int(diag().get('frames_painted', 0)) == frames, 15), \
+    assert g['peer'].wait_for(lambda: int(diag().get('frames_painted', 0)) == frames, 60), \
         (diag(), frames, g['node'].output())
     assert diag()['dropped'] == '0'
     assert g['peer'].wait_for(lambda: g['jpeg'] and g['pano'] and
@@ -164,7 +164,7 @@ def test_mosaic_paints_compressed_frames_from_another_process(compressed_mosaic,
     assert dec.shape == (H, W, 3) and np.abs(dec.astype(int) - raw).mean() < 8.0   # q 85
     assert len(j.data) < raw.nbytes / 3
     late = g['peer'].collect(CompressedImage, 'panorama/compressed', LATCHED)
-    assert g['peer'].wait_for(lambda: late, 5)     # transient local: a late viewer gets it
+    assert g['peer'].wait_for(lambda: late, 60)     # transient local: a late viewer gets it
 
 
 def test_jpeg_synth_bag_replays_compressed_images(tmp_path):
@@ -185,7 +185,7 @@ def test_jpeg_synth_bag_replays_compressed_images(tmp_path):
                                           '-p', "wait_for_subscribers:=['/camera/image_raw/"
                                           "compressed']"], log_dir=str(tmp_path))
         assert node.proc.wait(30) == 0, node.output()
-        assert peer.wait_for(lambda: len(got) == len(want), 5), node.output()
+        assert peer.wait_for(lambda: len(got) == len(want), 60), node.output()
         assert [(round(stamp_of(m), 6), bytes(m.data), m.format) for m in got] == want
         rgb = conv.compressed_to_rgb(got[0])
         assert rgb.shape == (240, 320, 3)

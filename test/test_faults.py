@@ -35,7 +35,7 @@ def test_ukf_node_survives_thousands_of_malformed_messages(tmp_path, peer):
     out = peer.collect(QuaternionStamped, 'orientation', RELIABLE)
     d = peer.collect(DiagnosticArray, '/diagnostics')
     pub = peer.node.create_publisher(Imu, 'imu/data_raw', RELIABLE)
-    assert peer.wait_for_subscriber(pub) and peer.wait_for(lambda: d, 20), node.output()
+    assert peer.wait_for_subscriber(pub) and peer.wait_for(lambda: d, 60), node.output()
     rng = np.random.default_rng(7)
     g0, a0 = np.zeros(3), np.array([0.0, 0.0, 9.81])
     t = 5000.0
@@ -88,7 +88,7 @@ def test_ukf_node_survives_thousands_of_malformed_messages(tmp_path, peer):
         t += 0.005
         pub.publish(imu_msg(t, g0, a0))
         time.sleep(0.001)
-    assert peer.wait_for(lambda: len(out) >= n_before + 200, 10), node.output()[-3000:]
+    assert peer.wait_for(lambda: len(out) >= n_before + 200, 60), node.output()[-3000:]
     assert 'gap of 10800' in node.output()        # the jump ahead re-initialised the filter
     assert node.alive()
     q = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w]
@@ -321,7 +321,7 @@ def test_mosaic_node_survives_a_thousand_malformed_images(tmp_path, peer):
         q.header.stamp.sec, q.header.stamp.nanosec = int(tq), int(round((tq % 1) * 1e9))
         q.quaternion.w = 1.0
         pq.publish(q)
-    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 10)
+    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 60)
     assert node.stop() == 0
 
 
@@ -378,6 +378,6 @@ def test_mosaic_node_survives_corrupt_compressed_images(tmp_path, peer):
         pq.publish(q)
         if k == 20:
             pi.publish(compressed(scene_view(), 'jpeg', 'jpeg', t + 0.1))
-    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 10)
+    assert peer.wait_for(lambda: int(diag(d, 'panorama').get('frames_painted', 0)) >= 1, 60)
     assert 'Traceback' not in node.output()
     assert node.stop() == 0

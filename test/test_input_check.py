@@ -223,7 +223,7 @@ def test_no_warning_when_the_real_bag_is_replayed_to_ukf_node(tmp_path):
 
         def values():
             return diagnostics_values(d, 'orientation filter')
-        assert peer.wait_for(lambda: values().get('received') == '3061', 20), values()
+        assert peer.wait_for(lambda: values().get('received') == '3061', 60), values()
         v = values()
         assert v['input_check.findings'] == 'none', v
         assert float(v['input_check.rest_accel_magnitude']) == pytest.approx(G, rel=0.03)

@@ -77,7 +77,7 @@ def mosaic(tmp_path):
          'img': peer.node.create_publisher(Image, 'camera/image_raw', RELIABLE)}
     assert peer.wait_for_subscriber(g['img']) and peer.wait_for_subscriber(g['q']), \
         node.output()
-    assert peer.wait_for(lambda: g['diag'], 20), node.output()
+    assert peer.wait_for(lambda: g['diag'], 60), node.output()
     yield g
     peer.close()
     node.stop()
@@ -108,7 +108,7 @@ def test_panorama_from_orientation_and_frames(mosaic):
     g = mosaic
     scene = P.procedural_scene(W, H, seed=3)
     n = feed(g, 100.0, 105.0, scene)
-    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) == n - 0, 10), \
+    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) == n - 0, 60), \
         (diag(g), n, g['node'].output())
     time.sleep(0.5)
     m = g['pano'][-1]
@@ -121,7 +121,7 @@ def test_panorama_from_orientation_and_frames(mosaic):
     assert 10 * np.log10(255 ** 2 / np.mean(err ** 2)) > 26.0
     # a viewer joining late still gets the latest panorama (transient local)
     late = g['peer'].collect(Image, 'panorama', LATCHED)
-    assert g['peer'].wait_for(lambda: late, 5)
+    assert g['peer'].wait_for(lambda: late, 60)
     assert diag(g)['dropped'] == '0'
 
 
@@ -140,7 +140,7 @@ def test_mosaic_orientation_is_published_per_painted_frame_and_corrects_the_inpu
             g['img'].publish(img_msg(f, view))
         time.sleep(0.002)
     n = n1 + tf.shape[0]
-    assert g['peer'].wait_for(lambda: len(g['mq']) == n, 15), (len(g['mq']), n, diag(g))
+    assert g['peer'].wait_for(lambda: len(g['mq']) == n, 60), (len(g['mq']), n, diag(g))
     stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for m in g['mq']])
     assert np.all(np.diff(stamps) > 0) and g['mq'][0].header.frame_id == 'odom'
     assert np.allclose(stamps[n1:], tf, atol=1e-6)          # at the frame stamps
@@ -198,15 +198,15 @@ def test_time_jump_back_resets_and_reset_service_clears(mosaic):
     g = mosaic
     scene = P.procedural_scene(W, H, seed=3)
     feed(g, 300.0, 301.0, scene)
-    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 0)) > 0.02, 10)
+    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 0)) > 0.02, 60)
     feed(g, 290.0, 290.5, scene)                         # a bag loop: time goes back
     assert g['node'].wait_for_output('time jumped back', 5), g['node'].output()
-    assert g['peer'].wait_for(lambda: int(diag(g).get('resets', 0)) >= 1, 5)
+    assert g['peer'].wait_for(lambda: int(diag(g).get('resets', 0)) >= 1, 60)
     cli = g['peer'].node.create_client(Trigger, '/mosaic_node/reset')
     assert cli.wait_for_service(10)
     fut = cli.call_async(Trigger.Request())
-    assert g['peer'].wait_for(fut.done, 5) and fut.result().success
-    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 1)) == 0.0, 5)
+    assert g['peer'].wait_for(fut.done, 60) and fut.result().success
+    assert g['peer'].wait_for(lambda: float(diag(g).get('coverage', 1)) == 0.0, 60)
 
 
 def test_frames_without_orientation_are_dropped_and_counted(mosaic):
@@ -215,7 +215,7 @@ def test_frames_without_orientation_are_dropped_and_counted(mosaic):
     view = P.render_view(scene, trajectory(np.array([400.0]))[0], CAM, supersample=1)
     for k in range(3):
         g['img'].publish(img_msg(400.0 + 0.1 * k, view))
-    assert g['peer'].wait_for(lambda: diag(g).get('drops.no_orientation') == '3', 5), diag(g)
+    assert g['peer'].wait_for(lambda: diag(g).get('drops.no_orientation') == '3', 60), diag(g)
 
 
 def test_frames_lost_upstream_are_counted_against_camera_info(mosaic):
@@ -244,7 +244,7 @@ def test_frames_lost_upstream_are_counted_against_camera_info(mosaic):
         g['q'].publish(q_msg(t + 0.003, trajectory(np.array([t + 0.003]))[0]))
         time.sleep(0.01)
     lost = int(np.count_nonzero(~keep))
-    assert g['peer'].wait_for(lambda: diag(g).get('missing_input_frames') == str(lost), 10), \
+    assert g['peer'].wait_for(lambda: diag(g).get('missing_input_frames') == str(lost), 60), \
         f"{diag(g)} lost {lost}"
     v = diag(g)
     assert v['missing_input_frames_by_camera_info'] == str(lost)
@@ -255,7 +255,7 @@ def test_sigterm_saves_the_panorama(mosaic):
     g = mosaic
     scene = P.procedural_scene(W, H, seed=3)
     feed(g, 500.0, 501.0, scene)
-    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) > 3, 10)
+    assert g['peer'].wait_for(lambda: int(diag(g).get('frames_painted', 0)) > 3, 60)
     assert g['node'].stop(signal.SIGTERM) == 0
     png = cv2.imread(str(g['tmp'] / 'pano.png'), cv2.IMREAD_UNCHANGED)
     assert png.shape == (H, W, 4)

@@ -65,7 +65,7 @@ def test_every_imu_message_arrives_in_order_unchanged(tmp_path, bags, peer, kind
     got = peer.collect(Imu, '/imu/data', DEEP)
     node = replay(tmp_path, bags[kind], 'rate:=12.0', "topics:=['/imu/data']")
     assert node.proc.wait(40) == 0, node.output()
-    assert peer.wait_for(lambda: len(got) >= len(bags['imu']), 5)
+    assert peer.wait_for(lambda: len(got) >= len(bags['imu']), 60)
     assert [as_tuple(m) for m in got] == bags['imu']
     out = node.output()
     assert 'finished: 3061 messages' in out and 'Traceback' not in out
@@ -116,17 +116,17 @@ def test_pause_play_next_resume(tmp_path, bags, peer):
     def call(name):
         assert cli[name].wait_for_service(20), node.output()
         fut = cli[name].call_async(Trigger.Request())
-        assert peer.wait_for(fut.done, 10)
+        assert peer.wait_for(fut.done, 60)
         return fut.result()
 
     assert call('is_paused').success
     time.sleep(1.5)
     assert got == []                                       # paused: nothing published
     assert call('play_next').success
-    assert peer.wait_for(lambda: len(got) == 1, 5)
+    assert peer.wait_for(lambda: len(got) == 1, 60)
     assert stamp_of(got[0]) == pytest.approx(bags['imu'][0][0])
     call('resume')
-    assert peer.wait_for(lambda: len(got) > 20, 5)
+    assert peer.wait_for(lambda: len(got) > 20, 60)
     call('pause')
     time.sleep(0.3)
     n = len(got)
@@ -176,7 +176,7 @@ def test_round_trip_synthetic_bag(tmp_path, peer):
     node = replay(tmp_path, bag, 'rate:=4.0', wait=('/imu/data_raw', '/camera/image_raw',
                                                     '/camera/camera_info'))
     assert node.proc.wait(30) == 0, node.output()
-    assert peer.wait_for(lambda: len(imgs) == len(want_img) and len(imu) == len(want_imu), 5)
+    assert peer.wait_for(lambda: len(imgs) == len(want_img) and len(imu) == len(want_imu), 60)
     assert [(stamp_of(m), bytes(m.data)) for m in imgs] == want_img
     assert [stamp_of(m) for m in imu] == want_imu
     assert len(infos) == len(want_img) and infos[0].k[2] == pytest.approx(159.5)

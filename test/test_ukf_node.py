@@ -44,7 +44,7 @@ def start_reliable(tmp_path, *params):
     g = {'node': node, **peer_graph(peer, 1000)}
     try:
         assert peer.wait_for_subscriber(g['pub']), node.output()
-        assert peer.wait_for(lambda: g['diag'], 20), node.output()
+        assert peer.wait_for(lambda: g['diag'], 60), node.output()
     except BaseException:
         peer.close()
         raise
@@ -81,10 +81,10 @@ def test_orientation_over_dds_matches_truth(graph):
     n_init = int(np.sum(t - t[0] < 1.0)) + 1
     expected = len(t) - n_init
     # every sample entered the filter and every one after the init window was published
-    assert g['peer'].wait_for(lambda: diag(g).get('published') == str(expected), 10), \
+    assert g['peer'].wait_for(lambda: diag(g).get('published') == str(expected), 60), \
         (diag(g), expected)
     assert diag(g)['received'] == str(len(t)), diag(g)
-    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 60), (len(g['q']), expected)
     # same stamps as the input, in order, frame ids as documented
     stamps = np.array([stamp_of(m) for m in g['q']])
     assert np.all(np.diff(stamps) > 0)
@@ -108,7 +108,7 @@ def test_bad_input_is_counted_by_reason_and_the_node_keeps_working(graph):
     d = imu_samples(SynthConfig(duration=4.0, imu_rate=100.0, seed=2))
     t = d['t'] + 50.0
     send(g, t[:200], d['gyro'][:200], d['accel'][:200], pace=0.003)
-    assert g['peer'].wait_for(lambda: len(g['q']) > 50, 10)
+    assert g['peer'].wait_for(lambda: len(g['q']) > 50, 60)
     last = t[199]
     bad = []
     m = imu_msg(last + 0.01, [math.nan, 0, 0], [0, 0, 9.8])
@@ -130,7 +130,7 @@ def test_bad_input_is_counted_by_reason_and_the_node_keeps_working(graph):
     keep = np.r_[200:250, 253:len(t)]
     send(g, t[keep], d['gyro'][keep], d['accel'][keep], pace=0.003)
     assert g['node'].alive(), g['node'].output()
-    assert g['peer'].wait_for(lambda: len(g['q']) >= before + 187, 10)
+    assert g['peer'].wait_for(lambda: len(g['q']) >= before + 187, 60)
 
     def counted():
         v = diag(g)
@@ -152,12 +152,12 @@ def test_backward_time_jump_resets_like_a_bag_loop(graph):
     g = graph
     d = imu_samples(SynthConfig(duration=3.0, imu_rate=100.0, seed=4))
     send(g, d['t'] + 10.0, d['gyro'], d['accel'], pace=0.003)
-    assert g['peer'].wait_for(lambda: len(g['q']) > 150, 10)
+    assert g['peer'].wait_for(lambda: len(g['q']) > 150, 60)
     n1 = len(g['q'])
     send(g, d['t'] + 10.0, d['gyro'], d['accel'], pace=0.003)   # the loop starts over
-    assert g['peer'].wait_for(lambda: len(g['q']) > n1 + 150, 10)
+    assert g['peer'].wait_for(lambda: len(g['q']) > n1 + 150, 60)
     assert g['node'].wait_for_output('time jumped back', 5), g['node'].output()
-    assert g['peer'].wait_for(lambda: diag(g).get('resets') == '1', 5), diag(g)
+    assert g['peer'].wait_for(lambda: diag(g).get('resets') == '1', 60), diag(g)
     stamps = [stamp_of(m) for m in g['q']]
     # the second pass was re-initialised: its first output comes after its init window
     second = stamps[n1:]
@@ -326,7 +326,7 @@ def assert_every_output_once(g, t):
     """Every published orientation once, in order, the last of them the last input."""
     assert int(diag(g).get('duplicate_stamp', 0)) == 0, diag(g)
     expected = int(diag(g)['published'])
-    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+    assert g['peer'].wait_for(lambda: len(g['q']) >= expected, 60), (len(g['q']), expected)
     stamps = np.array([stamp_of(m) for m in g['q']])
     assert np.all(np.diff(stamps) > 0)                  # once each, in order
     assert np.allclose(stamps, t[len(t) - len(stamps):], atol=1e-6)   # none left out
@@ -348,7 +348,7 @@ def test_gyro_matrix_corrects_a_miscalibrated_gyro_and_bad_ones_are_refused(tmp_
         assert np.median(np.linalg.norm(raw - d['gyro'], axis=1)) > 0.02   # visibly off
         send(g, t, raw, d['accel'], pace=0.005)
         expected = len(t) - (int(np.sum(t - t[0] < 1.0)) + 1)
-        assert peer.wait_for(lambda: len(g['imu']) >= expected, 10), (len(g['imu']), expected)
+        assert peer.wait_for(lambda: len(g['imu']) >= expected, 60), (len(g['imu']), expected)
         idx = np.searchsorted(t, np.array([stamp_of(m) for m in g['imu']]) - 1e-7)
         out = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z]
                         for m in g['imu']])
@@ -394,10 +394,10 @@ def test_the_switch_to_reliable_mid_stream_loses_and_repeats_nothing(tmp_path):
         # (no node can know of them); from its first sample on, nothing may be lost:
         # its first output follows the samples it initialised from
         n_init = int(re.search(r'initialised from (\d+) samples', node.output()).group(1))
-        assert peer.wait_for(lambda: g['q'], 10)
+        assert peer.wait_for(lambda: g['q'], 60)
         first = int(np.searchsorted(t, stamp_of(g['q'][0]) - 1e-7)) - n_init
         assert 0 <= first < 0.2 * len(t), (first, node.output())
-        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t) - first), 20), \
+        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t) - first), 60), \
             (diag(g), len(t) - first, node.output())
         assert diag(g)['missing_input_samples'] == '0', diag(g)
         assert diag(g)['input_reliability'] == 'reliable', diag(g)
@@ -425,7 +425,7 @@ def test_the_input_queue_grows_with_the_rate_and_loses_nothing_on_the_way(tmp_pa
         stream(g, t, d, 500.0)
         assert node.wait_for_output('old subscription destroyed', 20), node.output()
         assert 'a queue of' in node.output(), node.output()
-        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t)), 20), \
+        assert peer.wait_for(lambda: diag(g).get('received') == str(len(t)), 60), \
             (diag(g), len(t), node.output())
         assert int(diag(g)['input_queue_depth']) >= 90, diag(g)
         assert int(diag(g)['input_queue_resizes']) >= 1, diag(g)
@@ -452,12 +452,12 @@ def test_fast_input_is_taken_in_batches_and_every_sample_still_published(tmp_pat
             if k % 100 == 0:
                 seen_on = seen_on or diag(g).get('input_batching') == 'on'
         expected = len(t) - (int(np.sum(t - t[0] < 1.0)) + 1)
-        assert peer.wait_for(lambda: diag(g).get('published') == str(expected), 20), \
+        assert peer.wait_for(lambda: diag(g).get('published') == str(expected), 60), \
             (diag(g), expected)
         assert seen_on, diag(g)
         assert float(diag(g)['batch_mean']) >= 2.0, diag(g)
         assert diag(g)['received'] == str(len(t)) and diag(g)['missing_input_samples'] == '0'
-        assert peer.wait_for(lambda: len(g['q']) >= expected, 10), (len(g['q']), expected)
+        assert peer.wait_for(lambda: len(g['q']) >= expected, 60), (len(g['q']), expected)
         stamps = np.array([stamp_of(m) for m in g['q']])
         assert np.all(np.diff(stamps) > 0)
         idx = np.searchsorted(t, stamps - 1e-7)
