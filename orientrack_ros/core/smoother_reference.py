@@ -8,13 +8,14 @@ import numpy as np
 
 from . import _kernel as K
 from . import quaternion as quat
+from .ukf_reference import process_var
 
 
 def predict_reference(q, b, P, gyro, dt, prm, frozen):
     """Redo the filter's prediction from (q, b, P); return (qm, bm, Pp, G)."""
     n = P.shape[0]
     dt = min(dt, prm[K.P_MAX_DT])
-    qv = K.process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
+    qv = process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
     noise = np.full(n, qv * dt)
     if n == 6:
         noise[3:] = prm[K.P_BIAS_NOISE] ** 2 * dt

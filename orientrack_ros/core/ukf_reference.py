@@ -14,6 +14,7 @@ from .jit_handover import pure_python
 
 _detect = pure_python(K.detect)
 _lowpass_accel = pure_python(K.lowpass_accel)
+process_var = pure_python(K.process_var)
 
 
 def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
@@ -23,7 +24,7 @@ def ukf_step_reference(q, b, P, gyro, accel, dt, prm, aux, estimate_bias):
     flags = _detect(aux, gyro, accel, b, dt, prm)
     frozen = bool(flags & K.F_FROZEN)
     w = np.zeros(3) if frozen else np.asarray(gyro, dtype=float)
-    qv = K.process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
+    qv = process_var(np.asarray(gyro, dtype=float), b, prm, frozen)
     noise = np.full(n, qv * dt)
     if n == 6:
         noise[3:] = prm[K.P_BIAS_NOISE] ** 2 * dt
